@@ -45,30 +45,57 @@ from ledpretext.train import (
     train,
 )
 
-# name -> (minutes of train / val / test recording, builder, epochs, batch size, lr)
+# name -> recordings (minutes per train recording, val, test), builder, epochs, batch, lr.
+# Train recordings are separate rooms (one seed each): more rooms, less room to memorize.
 SETTINGS = {
-    "quick": dict(minutes=(2.0, 1.0, 1.0), builder="cpu_128x72", epochs=2, batch=16, lr=2e-3),
-    "cpu": dict(minutes=(30.0, 5.0, 10.0), builder="cpu_128x72", epochs=15, batch=32, lr=2e-3),
-    "full": dict(minutes=(240.0, 20.0, 20.0), builder="paper", epochs=40, batch=32, lr=1e-3),
+    "quick": dict(
+        train=(2.0,), val=1.0, test=1.0, builder="cpu_128x72", epochs=2, batch=16, lr=2e-3
+    ),
+    "cpu": dict(
+        train=(15.0, 15.0, 15.0),
+        val=5.0,
+        test=10.0,
+        builder="cpu_128x72",
+        epochs=12,
+        batch=32,
+        lr=2e-3,
+    ),
+    "full": dict(
+        train=(60.0,) * 4, val=20.0, test=20.0, builder="paper", epochs=40, batch=32, lr=1e-3
+    ),
 }
+TRAIN_SEEDS = (101, 102, 103, 104)
+VAL_SEED, TEST_SEED = 204, 303
+# LEDs re-randomize every second (the paper: 5 s). With ~30x fewer frames than the paper's 116k,
+# more label draws per frame keep the LED labels from being memorized through the scene
+# (docs/method.md, "Budget"). Everything else is the synthetic lab's default.
+BENCH_SYNTH = SynthConfig(led_period_s=1.0)
 
 
 def _generate(args: tuple[SynthConfig, Path]) -> Path:
     config, path = args
-    generate(config, path, progress=False)
+    partial = path.with_name(f".{path.name}.partial")  # an interrupted run never leaves half a file
+    truth = generate(config, partial, progress=False)
+    # The renderer's truth (incl. how much of the peer obstacles hide) for analysis.
+    truth.to_parquet(path.with_suffix(".truth.parquet"))
+    os.replace(partial, path)
     return path
 
 
 def make_recordings(
-    out: Path, minutes: tuple[float, float, float], base: SynthConfig, pool: ProcessPoolExecutor
-) -> dict[str, Path]:
-    """Train / val / test recordings with different seeds, generated in parallel, cached."""
-    paths, todo = {}, []
-    for (split, seed), mins in zip(
-        (("train", 101), ("val", 202), ("test", 303)), minutes, strict=True
-    ):
-        path = out / "data" / f"{split}_{mins:g}min_seed{seed}.mcap"
-        paths[split] = path
+    out: Path, setting: dict, base: SynthConfig, pool: ProcessPoolExecutor
+) -> dict[str, tuple[Path, ...]]:
+    """Train / val / test recordings with different seeds (rooms), generated in parallel, cached."""
+    plan = [
+        ("train", seed, mins) for seed, mins in zip(TRAIN_SEEDS, setting["train"], strict=False)
+    ]
+    plan += [("val", VAL_SEED, setting["val"]), ("test", TEST_SEED, setting["test"])]
+    paths: dict[str, tuple[Path, ...]] = {"train": (), "val": (), "test": ()}
+    todo = []
+    for split, seed, mins in plan:
+        name = f"{split}_{mins:g}min_seed{seed}_led{base.led_period_s:g}s_obst{base.n_obstacles}"
+        path = out.parent / "data" / f"{name}.mcap"
+        paths[split] += (path,)
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             todo.append((dataclasses.replace(base, minutes=mins, seed=seed), path))
@@ -111,11 +138,11 @@ def main() -> int:
     workers = args.workers or (1 if torch.cuda.is_available() else 2)
     threads = max(1, (os.cpu_count() or 2) // workers)
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-    paths = make_recordings(out, s["minutes"], SynthConfig(), pool)
+    paths = make_recordings(out, s, BENCH_SYNTH, pool)
     data = DataConfig(
-        train_recordings=(paths["train"],),
-        val_recordings=(paths["val"],),
-        test_recordings=(paths["test"],),
+        train_recordings=paths["train"],
+        val_recordings=paths["val"],
+        test_recordings=paths["test"],
         # The CPU budget trains on in-view frames only (docs/method.md); a GPU affords all frames.
         only_visible=name != "full",
     )

@@ -79,6 +79,8 @@ def pretext_loss(
     clamp: Clamp = "relu",
     p_norm: PNorm = "softmax",
     temperature: float = 1.0,
+    heading_mix: float = 1.0,
+    led_aux: float = 0.0,
     sample_weight: Tensor | None = None,
     led_names: Sequence[str] | None = None,
 ) -> tuple[Tensor, Parts]:
@@ -91,9 +93,21 @@ def pretext_loss(
     - P_n from `normalize_p(p_norm)`; W from `led_weights(clamp)`. Both carry gradients: the model
       lowers the loss by putting P_n where the LEDs are predictable and Psi where the LEDs it
       predicts well face the camera.
+    - `heading_mix` in [0, 1] blends W from uniform (1/n for every LED: position only, Psi gets no
+      gradient) to the cosine weights (1, the paper's loss). The training schedule ramps it up
+      after the position map has found the robot (docs/method.md, "Position first, heading
+      second"): with cosine weights from the start, a heading map that starts out constant weighs
+      one or two LEDs everywhere, the other LED maps never learn, and neither P nor Psi can leave
+      chance.
+    - `led_aux` >= 0 adds `led_aux * mean_l mapsum(BCE_l * sg(P_n))`: every LED map learns where
+      P_n points, whatever W says. P_n is detached, so the term moves neither P nor Psi. Without
+      it, W computed from a heading map that starts out nearly constant weighs one LED
+      everywhere, the other LED maps never learn, and Psi never turns toward them: the heading
+      stays constant (docs/method.md, "The auxiliary LED term"). 0 = the paper's loss.
     - `sample_weight` (B,) gives a weighted batch mean (e.g. to balance robots); default uniform.
 
-    Parts: "pretext" (= total), "pretext/<led>" per LED (they sum to "pretext"), and free
+    Parts: "pretext" (the paper's loss; `total` = "pretext" + led_aux * "led_aux"), "pretext/<led>"
+    per LED (they sum to "pretext"), "led_aux" (the auxiliary term, unweighted), and free
     diagnostics: "p_n_entropy" [nats] and "p_n_max" (mean peak mass of P_n; localization),
     "led_bce_map" (unweighted BCE over all cells: how predictable LEDs are anywhere).
     """
@@ -113,17 +127,28 @@ def pretext_loss(
         led_logit, y[:, :, None, None].expand_as(led_logit), reduction="none"
     )
     p_n = normalize_p(out[P_LOGIT], out[P], p_norm, temperature=temperature)
+    if not 0.0 <= heading_mix <= 1.0:
+        raise ValueError(f"heading_mix must be in [0, 1], got {heading_mix}")
     W = led_weights(out[SIN], out[COS], azimuths, clamp)
+    if heading_mix < 1.0:
+        W = heading_mix * W + (1.0 - heading_mix) / n
     per_led = (bce * p_n[:, None] * W).sum(dim=(2, 3)) * mask / n  # (B, n)
 
     weight = torch.ones(B).to(led_logit) if sample_weight is None else sample_weight.to(led_logit)
     weight = weight / weight.sum().clamp_min(1e-12)
     per_led_mean = (per_led * weight[:, None]).sum(dim=0)  # (n,)
     total = per_led_mean.sum()
+    if led_aux < 0:
+        raise ValueError(f"led_aux must be >= 0, got {led_aux}")
+    aux = total.new_zeros(())
+    if led_aux > 0:
+        aux_per_led = (bce * p_n.detach()[:, None]).sum(dim=(2, 3)) * mask  # (B, n)
+        aux = (aux_per_led.sum(dim=1) / n * weight).sum()
+        total = total + led_aux * aux
 
     names = list(led_names) if led_names is not None else [str(i) for i in range(n)]
     with torch.no_grad():
-        parts: Parts = {"pretext": total.detach()}
+        parts: Parts = {"pretext": (total - led_aux * aux).detach(), "led_aux": aux.detach()}
         parts.update({f"pretext/{name}": per_led_mean[i].detach() for i, name in enumerate(names)})
         parts["p_n_entropy"] = _entropy(p_n).mean()
         parts["p_n_max"] = p_n.flatten(1).amax(dim=1).mean()

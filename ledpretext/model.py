@@ -87,6 +87,12 @@ class LedFCN(nn.Module):
 
     `head_norm` adds a BatchNorm on the head's outputs, as the reference model does; it keeps the
     logits of all maps at a comparable scale early in training.
+
+    `p_gain` multiplies the position logit. The spatial softmax that normalizes P in the pretext
+    loss then runs at temperature 1 / p_gain: with a gain of 4 the position belief concentrates
+    about four times faster per optimizer step, which decides whether the pretext loss leaves its
+    chance plateau within a CPU budget (docs/method.md, "Temperature of P"). The argmax readout
+    is unchanged by it.
     """
 
     def __init__(
@@ -96,6 +102,7 @@ class LedFCN(nn.Module):
         *,
         head_norm: bool = True,
         width: float = 1.0,
+        p_gain: float = 1.0,
         in_channels: int = 3,
         input_size: tuple[int, int] = (640, 360),
     ) -> None:
@@ -104,7 +111,10 @@ class LedFCN(nn.Module):
             raise ConfigError(f"need at least one LED, got {n_leds}", field="n_leds")
         if width <= 0:
             raise ConfigError(f"must be positive, got {width}", field="width")
+        if not p_gain > 0:
+            raise ConfigError(f"must be positive, got {p_gain}", field="p_gain")
         self.n_leds = n_leds
+        self.p_gain = float(p_gain)
         self.input_size = input_size  # nominal (W, H) the builder designed the field for
         blocks: list[nn.Module] = []
         channels = in_channels
@@ -124,7 +134,7 @@ class LedFCN(nn.Module):
     def forward(self, image: Tensor) -> ModelOutput:
         """image (B, 3, H, W) float RGB in [0, 1] -> maps on the (H/stride, W/stride) grid."""
         maps = self.head_norm(self.head(self.body(image)))
-        p_logit = maps[:, 0]
+        p_logit = maps[:, 0] * self.p_gain
         led_logit = maps[:, N_POSE_CHANNELS:]
         return ModelOutput(
             p_logit=p_logit,
@@ -245,6 +255,7 @@ class ModelConfig:
     n_leds: int = 4  # LED maps to predict; build_model(n_leds=...) from the data overrides it
     head_norm: bool = True  # BatchNorm on the head's output maps, as the reference model
     width: float | None = None  # channel multiplier for the body; None = the builder's default
+    p_gain: float = 1.0  # gain on the position logit = 1 / softmax temperature of P_n
 
     def __post_init__(self) -> None:
         if self.builder not in MODELS:
@@ -256,11 +267,13 @@ class ModelConfig:
             raise ConfigError(f"need at least one LED, got {self.n_leds}", field="n_leds")
         if self.width is not None and self.width <= 0:
             raise ConfigError(f"must be positive, got {self.width}", field="width")
+        if not self.p_gain > 0:
+            raise ConfigError(f"must be positive, got {self.p_gain}", field="p_gain")
 
 
 def build_model(config: ModelConfig, n_leds: int | None = None) -> LedFCN:
     """The network a `ModelConfig` describes; `n_leds` (from the data) overrides config.n_leds."""
-    kw: dict = {"head_norm": config.head_norm}
+    kw: dict = {"head_norm": config.head_norm, "p_gain": config.p_gain}
     if config.width is not None:
         kw["width"] = config.width
     return MODELS[config.builder](config.n_leds if n_leds is None else n_leds, **kw)

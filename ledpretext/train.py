@@ -47,6 +47,22 @@ class LossConfig:
     heading_weight: Literal["pred", "target"] = (
         "pred"  # upperbound heading loss weighted by P_n or disc
     )
+    # Pretext schedule of W (docs/method.md, "Position first, heading second"): uniform LED
+    # weights for the first `heading_start_epochs`, then a linear blend into the cosine weights
+    # over `heading_ramp_epochs`. 0 and 0 = the paper's loss from the first step.
+    heading_start_epochs: float = 0.0
+    heading_ramp_epochs: float = 0.0
+    # Weight of the pretext's auxiliary LED term (losses.pretext_loss, docs/method.md); 0 = off.
+    led_aux: float = 0.0
+
+
+def heading_mix(config: LossConfig, epoch: float) -> float:
+    """The share of cosine (vs uniform) LED weights at fractional `epoch` (0 = start)."""
+    if epoch < config.heading_start_epochs:
+        return 0.0
+    if config.heading_ramp_epochs <= 0:
+        return 1.0
+    return min(1.0, (epoch - config.heading_start_epochs) / config.heading_ramp_epochs)
 
 
 @dataclass
@@ -101,6 +117,11 @@ class TrainConfig:
             raise ConfigError(f"must be > 0, got {o.lr}", field="optim.lr")
         if o.warmup_epochs < 0:
             raise ConfigError(f"must be >= 0, got {o.warmup_epochs}", field="optim.warmup_epochs")
+        for name in ("heading_start_epochs", "heading_ramp_epochs", "led_aux"):
+            if getattr(self.loss, name) < 0:
+                raise ConfigError(
+                    f"must be >= 0, got {getattr(self.loss, name)}", field=f"loss.{name}"
+                )
 
 
 Batch = dict[str, torch.Tensor]
@@ -128,7 +149,9 @@ def compute_loss(
     stride: int,
     width: int,
     led_names: tuple[str, ...] | None = None,
+    mix: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The configured loss; `mix` is the pretext's `heading_mix` (validation uses the full loss)."""
     if config.kind == "pretext":
         return pretext_loss(
             out,
@@ -137,6 +160,8 @@ def compute_loss(
             azimuths,
             clamp=config.clamp,
             p_norm=config.p_norm,
+            heading_mix=mix,
+            led_aux=config.led_aux,
             led_names=led_names,
         )
     return upperbound_loss(
@@ -213,10 +238,12 @@ def validate(
     for start in range(0, len(frames), 64):
         idx = torch.arange(start, min(start + 64, len(frames)))
         batch = batch_of(frames, idx, device)
-        loss, _ = compute_loss(
+        _, parts = compute_loss(
             config.loss, model(batch["image"]), batch, azimuths, model.stride, width
         )
-        total += float(loss) * len(idx)
+        # The paper's loss with full cosine weights and without the auxiliary LED term: the
+        # same yardstick for every epoch, whatever the schedule was doing at the time.
+        total += float(parts[config.loss.kind]) * len(idx)
         count += len(idx)
     stats = {"val_loss": total / max(1, count)}
     visible = frames.visible.numpy()
@@ -260,8 +287,9 @@ def train_epoch(
             group["lr"] = learning_rate(o, epoch * steps + step, steps)
         idx = order[step * o.batch_size : (step + 1) * o.batch_size]
         batch = apply_augment(batch_of(frames, idx, device), config.augment, mirror, generator)
+        mix = heading_mix(config.loss, epoch + step / steps)
         loss, parts = compute_loss(
-            config.loss, model(batch["image"]), batch, azimuths, model.stride, width, led_names
+            config.loss, model(batch["image"]), batch, azimuths, model.stride, width, led_names, mix
         )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -269,6 +297,7 @@ def train_epoch(
             torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
         optimizer.step()
         sums["loss"] = sums.get("loss", 0.0) + loss.item()
+        sums["heading_mix"] = sums.get("heading_mix", 0.0) + mix
         for name, value in parts.items():
             if value.numel() == 1:
                 sums[name] = sums.get(name, 0.0) + value.item()
@@ -297,13 +326,11 @@ def train(config: TrainConfig) -> Path:
     train_set = load_frames(
         recordings, config.data, "train", model.input_size, progress=config.progress
     )
+    # Validation frames pass the same filter as the training ones: a model trained on in-view
+    # frames always finds a robot, so its pretext loss on empty frames says nothing about learning
+    # and would pick the wrong epoch (docs/method.md, "Model selection").
     val_set = load_frames(
-        recordings,
-        config.data,
-        "val",
-        model.input_size,
-        only_visible=False,
-        progress=config.progress,
+        recordings, config.data, "val", model.input_size, progress=config.progress
     )
     if len(train_set) < config.optim.batch_size:
         raise ConfigError(

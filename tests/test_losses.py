@@ -221,3 +221,43 @@ def test_upperbound_gradient_is_finite_on_a_model() -> None:
     total.backward()
     grads = [p.grad for p in model.parameters() if p.grad is not None]
     assert grads and all(torch.isfinite(g).all() for g in grads)
+
+
+def _grads(**kw) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    out, leaves = maps(requires_grad=True, seed=3)
+    labels = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
+    total, parts = pretext_loss(out, labels, torch.ones(2, 4, dtype=torch.bool), AZ, **kw)
+    total.backward()
+    return total, {k: v.grad.clone() for k, v in leaves.items()} | {"parts": parts}  # type: ignore[dict-item]
+
+
+def test_heading_mix_zero_weighs_leds_uniformly_and_leaves_psi_alone() -> None:
+    out, _ = maps(seed=3)
+    labels = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
+    mask = torch.ones(2, 4, dtype=torch.bool)
+    total, _ = pretext_loss(out, labels, mask, AZ, heading_mix=0.0)
+    bce = F.binary_cross_entropy_with_logits(
+        out.led_logit, labels[:, :, None, None].expand_as(out.led_logit), reduction="none"
+    )
+    p_n = torch.softmax(out.p_logit.flatten(1), 1).view_as(out.p_logit)
+    expected = ((bce * p_n[:, None]).sum(dim=(2, 3)) / 4 / 4).sum(1).mean()
+    assert total.item() == pytest.approx(expected.item(), rel=1e-5)
+    _, grads = _grads(heading_mix=0.0)
+    assert grads["sin_raw"].abs().max() == 0 and grads["cos_raw"].abs().max() == 0
+    _, half = _grads(heading_mix=0.5)
+    assert half["sin_raw"].abs().max() > 0
+    with pytest.raises(ValueError, match="heading_mix"):
+        pretext_loss(out, labels, mask, AZ, heading_mix=1.5)
+
+
+def test_led_aux_trains_led_maps_only() -> None:
+    """The auxiliary LED term changes the LED gradient, not that of P or Psi."""
+    base_total, base = _grads()
+    aux_total, aux = _grads(led_aux=0.5)
+    for name in ("p_logit", "sin_raw", "cos_raw"):
+        torch.testing.assert_close(aux[name], base[name])
+    assert (aux["led_logit"] - base["led_logit"]).abs().max() > 1e-4
+    parts = aux["parts"]
+    assert parts["pretext"].item() == pytest.approx(base_total.item(), rel=1e-6)
+    expected = base_total.item() + 0.5 * parts["led_aux"].item()
+    assert aux_total.item() == pytest.approx(expected, rel=1e-6)

@@ -116,3 +116,19 @@ def test_output_reads_by_attribute_and_key_and_selects() -> None:
 
 def test_build_model_takes_n_leds_from_the_data() -> None:
     assert build_model(ModelConfig(builder="cpu_160x90"), n_leds=6).n_leds == 6
+
+
+def test_p_gain_scales_only_the_position_logit() -> None:
+    """p_gain = 1 / softmax temperature: same weights, position logit times the gain."""
+    torch.manual_seed(0)
+    base = build_model(ModelConfig(builder="cpu_128x72", head_norm=False)).eval()
+    gained = build_model(ModelConfig(builder="cpu_128x72", head_norm=False, p_gain=4.0)).eval()
+    gained.load_state_dict(base.state_dict())  # the gain is config, not a weight
+    image = torch.rand(2, 3, 72, 128)
+    with torch.no_grad():
+        a, b = base(image), gained(image)
+    torch.testing.assert_close(b.p_logit, 4.0 * a.p_logit)
+    torch.testing.assert_close(b.led_logit, a.led_logit)
+    torch.testing.assert_close(b.sin, a.sin)
+    with pytest.raises(ConfigError, match="p_gain"):
+        ModelConfig(p_gain=0.0)
