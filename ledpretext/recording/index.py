@@ -24,7 +24,7 @@ from ledpretext import geometry
 from ledpretext.robots import CameraIntrinsics, RobotDescription
 
 # Bump when columns or their derivation change: cached indexes of older versions are rebuilt.
-INDEX_VERSION = 1
+INDEX_VERSION = 2
 CACHE_SUFFIX = ".index.parquet"
 _CACHE_KEY = b"ledpretext.index"
 
@@ -55,6 +55,16 @@ class LedTrack:
     states: np.ndarray  # (K, n) bool, in the robot description's LED order
 
 
+@dataclass(frozen=True)
+class LabelTable:
+    """Stored image positions of one peer in one camera's frames (an importer's ground truth)."""
+
+    t_ns: np.ndarray  # (L,) int64 frame times, sorted
+    u: np.ndarray  # (L,) float64 [px]
+    v: np.ndarray  # (L,) float64 [px]
+    depth: np.ndarray  # (L,) float64 [m]
+
+
 def index_columns(led_names: tuple[str, ...]) -> list[str]:
     """The index's columns, in order."""
     return [
@@ -81,6 +91,7 @@ def index_columns(led_names: tuple[str, ...]) -> list[str]:
         "psi",
         "visible",
         *(f"facing_{name}" for name in led_names),
+        "stored_label",
     ]
 
 
@@ -91,11 +102,15 @@ def build_index(
     poses: Mapping[str, PoseTrack],
     leds: Mapping[str, LedTrack],
     led_names: tuple[str, ...],
+    labels: Mapping[tuple[str, str], LabelTable] | None = None,
 ) -> pd.DataFrame:
     """One row per (frame of camera robot c, robot p != c), rows sorted by (t_ns, camera, peer).
 
     Every camera in `frames` needs intrinsics, a camera mount and poses; every peer needs poses.
+    `labels[(camera, peer)]` are stored image positions: a frame with one at its exact time takes
+    u, v, depth from it (and visible, facing follow from them) instead of from the poses.
     """
+    labels = labels or {}
     camera_ids = sorted(rid for rid in frames if len(frames[rid].t_ns))
     frame_numbers = _frame_numbers(camera_ids, frames)
     blocks = []
@@ -118,6 +133,11 @@ def build_index(
             )
             psi = geometry.viewing_heading(T_world_peer, T_world_camera)
             visible = geometry.robot_visible(u, v, trusted, cam)
+            stored = np.zeros(len(t), dtype=bool)
+            if (cam_id, peer_id) in labels:
+                u, v, depth, visible, stored = _stored_labels(
+                    labels[(cam_id, peer_id)], t, u, v, depth, visible, cam
+                )
             facing = geometry.leds_facing_camera(psi, peer.leds) & visible[:, None]
             led_state, led_age = _led_state_at(leds.get(peer_id), t, len(peer.leds))
 
@@ -145,6 +165,7 @@ def build_index(
             block.update(led_age_s=led_age, u=u, v=v, depth=depth, psi=psi, visible=visible)
             for k, name in enumerate(led_names):
                 block[f"facing_{name}"] = facing[:, k]
+            block["stored_label"] = stored
             blocks.append(block)
 
     columns = index_columns(led_names)
@@ -163,6 +184,27 @@ def build_index(
     merged["row"] = np.arange(len(order), dtype=np.int64)
     df = pd.DataFrame({key: merged[key] for key in columns})
     return _with_dtypes(df, led_names)
+
+
+def _stored_labels(
+    table: LabelTable,
+    t: np.ndarray,
+    u: np.ndarray,
+    v: np.ndarray,
+    depth: np.ndarray,
+    visible: np.ndarray,
+    cam: CameraIntrinsics,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """u, v, depth, visible with the stored labels put in at frames that have one (same time)."""
+    k = np.clip(np.searchsorted(table.t_ns, t), 0, max(len(table.t_ns) - 1, 0))
+    stored = (table.t_ns[k] == t) if len(table.t_ns) else np.zeros(len(t), dtype=bool)
+    u, v, depth = (
+        np.where(stored, a[k], b) for a, b in ((table.u, u), (table.v, v), (table.depth, depth))
+    )
+    with np.errstate(invalid="ignore"):
+        # The stored label's own rule: in front of the camera and inside the image.
+        inside = (depth > 0) & (u >= 0) & (u < cam.width) & (v >= 0) & (v < cam.height)
+    return u, v, depth, np.where(stored, inside, visible), stored
 
 
 def _frame_numbers(
@@ -223,7 +265,13 @@ def _with_dtypes(df: pd.DataFrame, led_names: tuple[str, ...]) -> pd.DataFrame:
         "chunk_offset",
         "chunk_jpeg_offset",
     ]
-    bools = ["cam_pose_held", "peer_pose_held", "visible", *(f"facing_{n}" for n in led_names)]
+    bools = [
+        "cam_pose_held",
+        "peer_pose_held",
+        "visible",
+        *(f"facing_{n}" for n in led_names),
+        "stored_label",
+    ]
     dtypes: dict[str, Any] = {c: np.int64 for c in ints}
     dtypes.update({c: bool for c in bools})
     dtypes.update({f"led_{n}": np.int8 for n in led_names})

@@ -204,6 +204,7 @@ class Recording:
             collector.pose_tracks(at=frame_times),
             collector.led_tracks(),
             _shared_led_names(path, robots),
+            collector.label_tables(),
         )
         if write_cache:
             info = {
@@ -373,6 +374,8 @@ class _Collector:
         self.poses: dict[str, _PoseStore] = {}
         self.leds: dict[str, list[tuple[int, tuple[str, ...], tuple[bool, ...]]]] = {}
         self.calibrations: dict[str, list[tuple[int, Any]]] = {}
+        # per camera: (t, peer, u, v, depth) of stored labels (topic /<rid>/camera/labels)
+        self.labels: dict[str, list[tuple[int, str, float, float, float]]] = {}
         self._handlers: dict[int, Any] = {}
 
     def fresh(self) -> _Collector:
@@ -420,6 +423,14 @@ class _Collector:
                 events.append((view.log_time, tuple(msg.names), tuple(msg.on)))
 
             return EACH, on_leds
+        if kind == s.LABELS:
+            stored = self.labels.setdefault(robot_id, [])
+
+            def on_label(view: Any) -> None:
+                msg = _decode(parse, view, topic, self.mcap)
+                stored.append((view.log_time, msg.peer_id, msg.u, msg.v, msg.depth))
+
+            return EACH, on_label
         calibrations = self.calibrations.setdefault(robot_id, [])
         return EACH, lambda view: calibrations.append(
             (view.log_time, _decode(parse, view, topic, self.mcap))
@@ -502,6 +513,13 @@ class _Collector:
                     raise fail(
                         f"a LedState of robot {rid!r} at t={t} names LEDs {list(msg_names)}, "
                         f"its description has {list(expected)}"
+                    )
+        for cam_id, stored in self.labels.items():
+            for t, peer, *_ in stored:
+                if peer not in robots or peer == cam_id:
+                    raise fail(
+                        f"a label on topic {s.robot_topic(cam_id, s.LABELS)} at t={t} is for "
+                        f"peer {peer!r}, which is not another robot of this recording"
                     )
         return robots, cameras, metadata
 
@@ -593,6 +611,17 @@ class _Collector:
                 states[k] = on
             order = np.argsort(t, kind="stable")
             out[rid] = ix.LedTrack(t[order], states[order])
+        return out
+
+    def label_tables(self) -> dict[tuple[str, str], ix.LabelTable]:
+        """Stored labels per (camera, peer), sorted by time (validate() checked the peers)."""
+        out = {}
+        for cam_id, stored in self.labels.items():
+            for peer in sorted({peer for _, peer, *_ in stored}):
+                rows = sorted((e for e in stored if e[1] == peer), key=_first)
+                t = np.array([e[0] for e in rows], dtype=np.int64)
+                values = np.array([e[2:] for e in rows], dtype=np.float64).reshape(-1, 3)
+                out[(cam_id, peer)] = ix.LabelTable(t, values[:, 0], values[:, 1], values[:, 2])
         return out
 
 

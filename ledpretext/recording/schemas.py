@@ -39,8 +39,13 @@ IMAGE = "camera/image"
 CALIBRATION = "camera/calibration"
 POSE = "pose"
 LEDS = "leds"
-ROBOT_TOPIC_KINDS = (IMAGE, CALIBRATION, POSE, LEDS)
-_ROBOT_TOPIC = re.compile(r"^/(?P<rid>[^/]+)/(?P<kind>camera/image|camera/calibration|pose|leds)$")
+# Optional: image positions of peers measured or computed elsewhere (an importer's ground truth);
+# on the camera robot's topic, one message per (frame, peer). The index prefers them to its own.
+LABELS = "camera/labels"
+ROBOT_TOPIC_KINDS = (IMAGE, CALIBRATION, POSE, LEDS, LABELS)
+_ROBOT_TOPIC = re.compile(
+    r"^/(?P<rid>[^/]+)/(?P<kind>camera/image|camera/calibration|camera/labels|pose|leds)$"
+)
 
 SUPPORTED_IMAGE_FORMATS = ("jpeg", "jpg", "png", "webp")
 SUPPORTED_DISTORTION_MODELS = ("plumb_bob", "rational_polynomial", "")
@@ -65,7 +70,7 @@ def camera_frame(robot_id: str) -> str:
     return f"{robot_id}/camera"
 
 
-# --- ledpretext.LedState, built without protoc ---
+# --- ledpretext.LedState and ledpretext.PeerLabel, built without protoc ---
 
 
 def _led_state_file() -> descriptor_pb2.FileDescriptorProto:
@@ -90,25 +95,53 @@ def _led_state_file() -> descriptor_pb2.FileDescriptorProto:
     return proto
 
 
-def _register_led_state() -> type[Message]:
+def _peer_label_file() -> descriptor_pb2.FileDescriptorProto:
+    proto = descriptor_pb2.FileDescriptorProto(
+        name="ledpretext/PeerLabel.proto",
+        package="ledpretext",
+        syntax="proto3",
+        dependency=["google/protobuf/timestamp.proto"],
+    )
+    message = proto.message_type.add(name="PeerLabel")
+    field = descriptor_pb2.FieldDescriptorProto
+    message.field.add(name="peer_id", number=1, type=field.TYPE_STRING, label=field.LABEL_OPTIONAL)
+    for number, name in enumerate(("u", "v", "depth"), start=2):
+        message.field.add(
+            name=name, number=number, type=field.TYPE_DOUBLE, label=field.LABEL_OPTIONAL
+        )
+    message.field.add(
+        name="timestamp",
+        number=5,
+        type=field.TYPE_MESSAGE,
+        type_name=".google.protobuf.Timestamp",
+        label=field.LABEL_OPTIONAL,
+    )
+    message.field.add(name="source", number=6, type=field.TYPE_STRING, label=field.LABEL_OPTIONAL)
+    return proto
+
+
+def _register(full_name: str, build: Any) -> type[Message]:
+    """The message class of one of our own schemas, added to the default pool once."""
     pool = descriptor_pool.Default()
     # Importing timestamp_pb2 puts google/protobuf/timestamp.proto into the default pool.
     assert timestamp_pb2.Timestamp.DESCRIPTOR.file.name == "google/protobuf/timestamp.proto"
     try:
-        descriptor = pool.FindMessageTypeByName("ledpretext.LedState")
+        descriptor = pool.FindMessageTypeByName(full_name)
     except KeyError:
-        pool.Add(_led_state_file())
-        descriptor = pool.FindMessageTypeByName("ledpretext.LedState")
+        pool.Add(build())
+        descriptor = pool.FindMessageTypeByName(full_name)
     return message_factory.GetMessageClass(descriptor)
 
 
-LedState: Any = _register_led_state()
+LedState: Any = _register("ledpretext.LedState", _led_state_file)
+PeerLabel: Any = _register("ledpretext.PeerLabel", _peer_label_file)
 
 SCHEMA_NAMES = {
     IMAGE: "foxglove.CompressedImage",
     CALIBRATION: "foxglove.CameraCalibration",
     POSE: "foxglove.PoseInFrame",
     LEDS: "ledpretext.LedState",
+    LABELS: "ledpretext.PeerLabel",
 }
 MESSAGE_CLASSES: dict[str, Any] = {
     "foxglove.CompressedImage": CompressedImage,
@@ -116,6 +149,7 @@ MESSAGE_CLASSES: dict[str, Any] = {
     "foxglove.PoseInFrame": PoseInFrame,
     "foxglove.FrameTransform": FrameTransform,
     "ledpretext.LedState": LedState,
+    "ledpretext.PeerLabel": PeerLabel,
 }
 
 

@@ -157,6 +157,40 @@ class RecordingWriter:
         )
         self._write(s.robot_topic(robot_id, s.LEDS), msg, t_ns)
 
+    def write_label(
+        self,
+        camera_id: str,
+        t_ns: int,
+        peer_id: str,
+        u: float,
+        v: float,
+        depth: float,
+        source: str = "",
+    ) -> None:
+        """A stored image position of `peer_id` in the frame camera `camera_id` took at t_ns.
+
+        The index uses it instead of the position it derives from the poses (for imported data
+        whose own labels are the ground truth); `source` says where it came from. u, v may be NaN
+        (the peer is not projectable, e.g. behind the camera).
+        """
+        self._check_open(camera_id)
+        self._check_open(peer_id)
+        if camera_id not in self._cameras:
+            raise ValueError(f"robot {camera_id!r} has no camera; a label needs a camera robot")
+        if peer_id == camera_id:
+            raise ValueError(f"robot {camera_id!r} cannot be its own peer")
+        t_ns = _check_time(t_ns)
+        self._static(t_ns)
+        msg = s.PeerLabel(
+            peer_id=peer_id,
+            u=float(u),
+            v=float(v),
+            depth=float(depth),
+            timestamp=s.timestamp(t_ns),
+            source=source,
+        )
+        self._write(s.robot_topic(camera_id, s.LABELS), msg, t_ns)
+
     # --- life cycle ---
 
     def close(self) -> None:
