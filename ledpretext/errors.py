@@ -28,3 +28,7 @@ class ConfigError(LedpretextError):
     def __init__(self, problem: str, field: str | None = None, path: str | Path | None = None):
         self.field = field
         super().__init__(f"{field}: {problem}" if field else problem, path)
+
+
+class SourceError(LedpretextError):
+    """Data from another tool cannot be imported: a ROS bag, an HDF5 dataset or a topic map."""

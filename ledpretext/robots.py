@@ -193,18 +193,32 @@ def optical_rotation_from_base(tilt_down_deg: float) -> tuple[float, float, floa
     return tuple(Rotation.from_matrix(pitch @ level).as_quat())  # type: ignore[return-value]
 
 
-def robomaster_s1(robot_id: str, tilt_down_deg: float = 8.0) -> RobotDescription:
-    """The paper's n=4 LED layout (bf, bb on the chassis; tl, tr on the turret)."""
-    deg = math.radians
-    leds = (
-        LedSpec("bf", (0.166, -0.002, 0.078), 0.0, deg(80)),
-        LedSpec("bb", (-0.167, -0.002, 0.065), math.pi, deg(80)),
-        LedSpec("tl", (-0.002, 0.069, 0.206), math.pi / 2, deg(90)),
-        LedSpec("tr", (-0.002, -0.069, 0.206), -math.pi / 2, deg(90)),
-    )
+# The six LEDs of the RoboMaster S1 (reference notes): position in the base frame [m], facing
+# azimuth and half-angle from the reference code's visibility ranges (bl [35, 145] deg -> 90 +- 55).
+_deg = math.radians
+ROBOMASTER_LEDS: dict[str, LedSpec] = {
+    "bf": LedSpec("bf", (0.166, -0.002, 0.078), 0.0, _deg(80)),
+    "bb": LedSpec("bb", (-0.167, -0.002, 0.065), math.pi, _deg(80)),
+    "bl": LedSpec("bl", (-0.001, 0.097, 0.065), math.pi / 2, _deg(55)),
+    "br": LedSpec("br", (-0.001, -0.097, 0.065), -math.pi / 2, _deg(55)),
+    "tl": LedSpec("tl", (-0.002, 0.069, 0.206), math.pi / 2, _deg(90)),
+    "tr": LedSpec("tr", (-0.002, -0.069, 0.206), -math.pi / 2, _deg(90)),
+}
+PAPER_LEDS = ("bf", "bb", "tl", "tr")  # the paper's n = 4; bl and br stay off
+
+
+def robomaster_s1(
+    robot_id: str, tilt_down_deg: float = 8.0, leds: tuple[str, ...] = PAPER_LEDS
+) -> RobotDescription:
+    """The paper's robot with the LEDs named in `leds` (default: its n=4 layout bf, bb, tl, tr)."""
+    unknown = [name for name in leds if name not in ROBOMASTER_LEDS]
+    if unknown:
+        raise DescriptionError(
+            f"the RoboMaster S1 has no LED {unknown[0]!r}; it has {', '.join(ROBOMASTER_LEDS)}"
+        )
     return RobotDescription(
         robot_id=robot_id,
-        leds=leds,
+        leds=tuple(ROBOMASTER_LEDS[name] for name in leds),
         # The body's visual centre: where a detector's peak belongs (the base origin is on the floor).
         reference_point=(0.0, 0.0, 0.14),
         camera_mount=CameraMount((0.075, 0.0, 0.234), optical_rotation_from_base(tilt_down_deg)),
