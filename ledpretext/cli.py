@@ -6,15 +6,19 @@ User errors (bad files, bad configs) print one line and exit with code 2, never 
 from __future__ import annotations
 
 import sys
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Union
 
 import tyro
 
 from ledpretext.errors import LedpretextError
 from ledpretext.evaluate import EvalConfig
+from ledpretext.io.h5 import H5ImportConfig
 from ledpretext.synth import SynthConfig
 from ledpretext.train import TrainConfig
+
+Output = Annotated[Path, tyro.conf.arg(aliases=("-o",))]
 
 
 def synth(
@@ -153,6 +157,45 @@ def render_video(
     print(f"wrote {result.mp4} ({result.frames} frames, {result.size[0]}x{result.size[1]})")
 
 
+@dataclass
+class ImportH5:
+    """Import one of the authors' HDF5 datasets; their projections become the labels."""
+
+    file: Annotated[Path, tyro.conf.Positional]  # the .h5 file (e.g. four_leds_training.h5)
+    out: Output  # the recording to write (.mcap)
+    config: Annotated[H5ImportConfig, tyro.conf.OmitArgPrefixes]
+
+    def run(self) -> None:
+        from ledpretext.io.h5 import import_h5
+
+        print(import_h5(self.file, self.out, self.config).format())
+
+
+@dataclass
+class ImportRos2:
+    """Import a ROS 2 bag (rosbag2 MCAP or sqlite3; no ROS install needed) via a topic map."""
+
+    bag: Annotated[Path, tyro.conf.Positional]  # bag directory, or its .mcap / .db3 file
+    map: Path  # the topic map (TOML), see docs/importing.md
+    out: Output  # the recording to write (.mcap)
+
+    def run(self) -> None:
+        from ledpretext.io.ros2 import import_ros2
+
+        print(import_ros2(self.bag, self.map, self.out).format())
+
+
+ImportSource = Union[  # noqa: UP007 - tyro reads the subcommand annotations of a Union
+    Annotated[ImportRos2, tyro.conf.subcommand("ros2")],
+    Annotated[ImportH5, tyro.conf.subcommand("h5")],
+]
+
+
+def import_(source: Annotated[ImportSource, tyro.conf.arg(name="")]) -> None:
+    """Import data recorded with other tools into a recording (see docs/importing.md)."""
+    source.run()
+
+
 COMMANDS = {
     "synth": synth,
     "info": info,
@@ -160,6 +203,7 @@ COMMANDS = {
     "eval": eval,
     "serve": serve,
     "render-video": render_video,
+    "import": import_,
 }
 
 
