@@ -8,13 +8,14 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Union
+from typing import Annotated, Literal, Union
 
 import tyro
 
 from ledpretext.errors import LedpretextError
 from ledpretext.evaluate import EvalConfig
 from ledpretext.io.h5 import H5ImportConfig
+from ledpretext.io.rerun_export import RerunExportConfig
 from ledpretext.synth import SynthConfig
 from ledpretext.train import TrainConfig
 
@@ -196,6 +197,24 @@ def import_(source: Annotated[ImportSource, tyro.conf.arg(name="")]) -> None:
     source.run()
 
 
+def export(
+    target: Annotated[Literal["rerun"], tyro.conf.Positional],
+    recording: Annotated[Path, tyro.conf.Positional],
+    out: Output,
+    config: Annotated[RerunExportConfig, tyro.conf.OmitArgPrefixes],
+) -> None:
+    """Export a recording (and a checkpoint's maps and predictions) for another viewer.
+
+    Args:
+        target: rerun: a .rrd file for the Rerun viewer (`rerun out.rrd`).
+        recording: The recording (*.mcap).
+        out: The file to write (.rrd).
+    """
+    from ledpretext.io.rerun_export import export_rerun
+
+    print(export_rerun(recording, out, config).format())
+
+
 COMMANDS = {
     "synth": synth,
     "info": info,
@@ -204,6 +223,7 @@ COMMANDS = {
     "serve": serve,
     "render-video": render_video,
     "import": import_,
+    "export": export,
 }
 
 
