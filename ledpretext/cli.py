@@ -6,6 +6,7 @@ User errors (bad files, bad configs) print one line and exit with code 2, never 
 from __future__ import annotations
 
 import sys
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Literal, Union
@@ -215,7 +216,7 @@ def export(
     print(export_rerun(recording, out, config).format())
 
 
-COMMANDS = {
+COMMANDS: dict[str, Callable[..., None]] = {
     "synth": synth,
     "info": info,
     "train": train,

@@ -199,12 +199,12 @@ def _log_frame(
         peer = str(row["peer"])
         truth = f"{base}/truth/{peer}"
         if bool(row["visible"]):
-            uv = [[float(row["u"]), float(row["v"])]]
-            stream.log(truth, rr.Points2D(uv, radii=3.0, colors=[TRUTH_RGB], labels=[peer]))
+            point = [[float(row["u"]), float(row["v"])]]
+            stream.log(truth, rr.Points2D(point, radii=3.0, colors=[TRUTH_RGB], labels=[peer]))
             dx, dy = arrow_direction(float(row["psi"]))
             stream.log(
                 f"{truth}/heading",
-                rr.Arrows2D(origins=uv, vectors=[[dx * arrow, dy * arrow]], colors=[TRUTH_RGB]),
+                rr.Arrows2D(origins=point, vectors=[[dx * arrow, dy * arrow]], colors=[TRUTH_RGB]),
             )
         else:  # a frame without the peer: nothing of an earlier frame may linger
             stream.log(truth, rr.Clear(recursive=True))

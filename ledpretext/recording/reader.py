@@ -618,7 +618,7 @@ class _Collector:
         out = {}
         for cam_id, stored in self.labels.items():
             for peer in sorted({peer for _, peer, *_ in stored}):
-                rows = sorted((e for e in stored if e[1] == peer), key=_first)
+                rows = sorted((e for e in stored if e[1] == peer), key=lambda e: e[0])
                 t = np.array([e[0] for e in rows], dtype=np.int64)
                 values = np.array([e[2:] for e in rows], dtype=np.float64).reshape(-1, 3)
                 out[(cam_id, peer)] = ix.LabelTable(t, values[:, 0], values[:, 1], values[:, 2])
