@@ -37,10 +37,10 @@ from ledpretext.evaluate import (
 from ledpretext.recording import Recording
 from ledpretext.synth import SynthConfig, generate
 from ledpretext.train import (
-    LossConfig,
     OptimConfig,
     TrainConfig,
     recipe_augment,
+    recipe_loss,
     recipe_model,
     train,
 )
@@ -56,7 +56,7 @@ SETTINGS = {
         val=5.0,
         test=10.0,
         builder="cpu_128x72",
-        epochs=12,
+        epochs=8,
         batch=32,
         lr=2e-3,
     ),
@@ -150,7 +150,7 @@ def main() -> int:
         TrainConfig(
             data=data,
             model=dataclasses.replace(recipe_model(), builder=s["builder"]),
-            loss=LossConfig(kind=kind),  # type: ignore[arg-type]
+            loss=dataclasses.replace(recipe_loss(), kind=kind),  # type: ignore[arg-type]
             optim=OptimConfig(epochs=epochs, batch_size=s["batch"], lr=s["lr"]),
             augment=recipe_augment(),
             run_dir=out / "runs" / f"{kind}_r{replica}",

@@ -29,7 +29,7 @@ def demo_train_config(recording: Path, run_dir: Path, progress: bool = True):
     Tune the demo here (and only here): builder, epochs, batch size, learning rate, splits.
     """
     from ledpretext.data import DataConfig, SplitConfig
-    from ledpretext.train import LossConfig, OptimConfig, TrainConfig, recipe_model
+    from ledpretext.train import OptimConfig, TrainConfig, recipe_loss, recipe_model
 
     return TrainConfig(
         data=DataConfig(
@@ -37,7 +37,7 @@ def demo_train_config(recording: Path, run_dir: Path, progress: bool = True):
             split=SplitConfig(block_s=30.0, val_share=0.1, test_share=0.2, guard_s=2.0),
         ),
         model=recipe_model(),  # cpu_128x72: the demo trains in about a minute on 2 cores
-        loss=LossConfig(kind="pretext"),
+        loss=recipe_loss(),
         optim=OptimConfig(epochs=10, batch_size=32, lr=2e-3, warmup_epochs=0.5),
         run_dir=run_dir,
         resume=True,  # an interrupted demo training picks up where it stopped

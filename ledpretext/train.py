@@ -77,8 +77,15 @@ class OptimConfig:
 
 
 def recipe_model() -> ModelConfig:
-    """The CPU recipe's network (docs/method.md): 128x72 input, field 36 px, no output BatchNorm."""
-    return ModelConfig(builder="cpu_128x72", head_norm=False)
+    """The CPU recipe's network (docs/method.md): 128x72 input, field 36 px, no output BatchNorm,
+    position logit gain 4 (P_n at softmax temperature 1/4)."""
+    return ModelConfig(builder="cpu_128x72", head_norm=False, p_gain=4.0)
+
+
+def recipe_loss() -> LossConfig:
+    """The CPU recipe's pretext loss (docs/method.md): the paper's, relu-clamped W, plus the
+    auxiliary LED term at weight 0.25 so that every LED map learns from the start."""
+    return LossConfig(kind="pretext", clamp="relu", p_norm="softmax", led_aux=0.25)
 
 
 def recipe_augment() -> AugmentConfig:
@@ -91,7 +98,7 @@ def recipe_augment() -> AugmentConfig:
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=recipe_model)
-    loss: LossConfig = field(default_factory=LossConfig)
+    loss: LossConfig = field(default_factory=recipe_loss)
     optim: OptimConfig = field(default_factory=OptimConfig)
     augment: AugmentConfig = field(default_factory=recipe_augment)
     run_dir: Path = Path("runs/run")  # checkpoints, metrics.jsonl and config.json go here
