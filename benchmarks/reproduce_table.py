@@ -49,19 +49,36 @@ from ledpretext.train import (
 # Train recordings are separate rooms (one seed each): more rooms, less room to memorize.
 SETTINGS = {
     "quick": dict(
-        train=(2.0,), val=1.0, test=1.0, builder="cpu_128x72", epochs=2, batch=16, lr=2e-3
+        train=(2.0,),
+        val=1.0,
+        test=1.0,
+        builder="cpu_128x72",
+        epochs=2,
+        ub_epochs=2,
+        batch=16,
+        lr=2e-3,
     ),
     "cpu": dict(
         train=(15.0, 15.0, 15.0),
         val=5.0,
         test=10.0,
         builder="cpu_128x72",
-        epochs=8,
+        epochs=10,
+        # The Upperbound converges in a few epochs (28 px / 14 deg after two); half the Pretext's
+        # budget keeps the benchmark within 2 h and can only make the upper bound weaker.
+        ub_epochs=5,
         batch=32,
         lr=2e-3,
     ),
     "full": dict(
-        train=(60.0,) * 4, val=20.0, test=20.0, builder="paper", epochs=40, batch=32, lr=1e-3
+        train=(60.0,) * 4,
+        val=20.0,
+        test=20.0,
+        builder="paper",
+        epochs=40,
+        ub_epochs=40,
+        batch=32,
+        lr=1e-3,
     ),
 }
 TRAIN_SEEDS = (101, 102, 103, 104)
@@ -151,15 +168,21 @@ def main() -> int:
             data=data,
             model=dataclasses.replace(recipe_model(), builder=s["builder"]),
             loss=dataclasses.replace(recipe_loss(), kind=kind),  # type: ignore[arg-type]
-            optim=OptimConfig(epochs=epochs, batch_size=s["batch"], lr=s["lr"]),
+            optim=OptimConfig(
+                epochs=epochs if kind == "pretext" else args.epochs or s["ub_epochs"],
+                batch_size=s["batch"],
+                lr=s["lr"],
+                warmup_epochs=0.25,  # a long warm-up only delays the pretext leaving chance
+            ),
             augment=recipe_augment(),
             run_dir=out / "runs" / f"{kind}_r{replica}",
             seed=replica,
             threads=threads,
             progress=False,
         )
-        for replica in range(args.replicas)
+        # All Pretext runs first: they are the long ones, two run side by side.
         for kind in args.models.split(",")
+        for replica in range(args.replicas)
     ]
     groups: dict[str, list[pd.DataFrame]] = {}
     for config, summary in zip(configs, pool.map(_train_and_evaluate, configs), strict=True):
@@ -195,7 +218,8 @@ def main() -> int:
     table.to_csv(out / "table.csv", index=False)
     elapsed = time.perf_counter() - started
     print(
-        f"\nTable I ({name}, {args.replicas} replicas, {epochs} epochs, {elapsed / 60:.1f} min, "
+        f"\nTable I ({name}, {args.replicas} replicas, {epochs} epochs (Upperbound "
+        f"{args.epochs or s['ub_epochs']}), {elapsed / 60:.1f} min, "
         f"torch threads {torch.get_num_threads()}):\n"
     )
     print(markdown)

@@ -6,6 +6,7 @@ Each returns `(total, parts)`: `total` carries the gradient, `parts` holds detac
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from typing import Literal
 
@@ -81,6 +82,8 @@ def pretext_loss(
     temperature: float = 1.0,
     heading_mix: float = 1.0,
     led_aux: float = 0.0,
+    led_mil: float = 0.0,
+    mil_sharpness: float = 4.0,
     sample_weight: Tensor | None = None,
     led_names: Sequence[str] | None = None,
 ) -> tuple[Tensor, Parts]:
@@ -104,6 +107,12 @@ def pretext_loss(
       it, W computed from a heading map that starts out nearly constant weighs one LED
       everywhere, the other LED maps never learn, and Psi never turns toward them: the heading
       stays constant (docs/method.md, "The auxiliary LED term"). 0 = the paper's loss.
+    - `led_mil` >= 0 adds `led_mil * mean_l BCE(LSE_r(L_l), y_l)`: each LED map pooled over the
+      image with a log-sum-exp of sharpness r = `mil_sharpness` (a soft maximum: "somewhere in
+      this image LED l is on") against the frame's label, multiple-instance learning from the
+      same LED labels. Its gradient goes to the few cells that respond most, so the LED maps learn
+      to fire on lit LEDs long before P_n points anywhere (docs/method.md, "The MIL term").
+      It does not involve P or Psi. 0 = the paper's loss.
     - `sample_weight` (B,) gives a weighted batch mean (e.g. to balance robots); default uniform.
 
     Parts: "pretext" (the paper's loss; `total` = "pretext" + led_aux * "led_aux"), "pretext/<led>"
@@ -145,10 +154,26 @@ def pretext_loss(
         aux_per_led = (bce * p_n.detach()[:, None]).sum(dim=(2, 3)) * mask  # (B, n)
         aux = (aux_per_led.sum(dim=1) / n * weight).sum()
         total = total + led_aux * aux
+    if led_mil < 0 or not mil_sharpness > 0:
+        raise ValueError(f"need led_mil >= 0 and mil_sharpness > 0, got {led_mil}, {mil_sharpness}")
+    mil = total.new_zeros(())
+    if led_mil > 0:
+        cells = led_logit.flatten(2)  # (B, n, h*w)
+        # Normalized LSE: between the mean (r -> 0) and the max (r -> inf) of the cell logits.
+        pooled = (
+            torch.logsumexp(mil_sharpness * cells, dim=2) - math.log(cells.shape[2])
+        ) / mil_sharpness
+        mil_bce = F.binary_cross_entropy_with_logits(pooled, y, reduction="none") * mask
+        mil = (mil_bce.sum(dim=1) / n * weight).sum()
+        total = total + led_mil * mil
 
     names = list(led_names) if led_names is not None else [str(i) for i in range(n)]
     with torch.no_grad():
-        parts: Parts = {"pretext": (total - led_aux * aux).detach(), "led_aux": aux.detach()}
+        parts: Parts = {
+            "pretext": (total - led_aux * aux - led_mil * mil).detach(),
+            "led_aux": aux.detach(),
+            "led_mil": mil.detach(),
+        }
         parts.update({f"pretext/{name}": per_led_mean[i].detach() for i, name in enumerate(names)})
         parts["p_n_entropy"] = _entropy(p_n).mean()
         parts["p_n_max"] = p_n.flatten(1).amax(dim=1).mean()

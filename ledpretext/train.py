@@ -54,6 +54,9 @@ class LossConfig:
     heading_ramp_epochs: float = 0.0
     # Weight of the pretext's auxiliary LED term (losses.pretext_loss, docs/method.md); 0 = off.
     led_aux: float = 0.0
+    # Weight and sharpness of the pretext's MIL term (LSE-pooled LED maps vs the frame's labels).
+    led_mil: float = 0.0
+    mil_sharpness: float = 4.0
 
 
 def heading_mix(config: LossConfig, epoch: float) -> float:
@@ -84,8 +87,11 @@ def recipe_model() -> ModelConfig:
 
 def recipe_loss() -> LossConfig:
     """The CPU recipe's pretext loss (docs/method.md): the paper's, relu-clamped W, plus the
-    auxiliary LED term at weight 0.25 so that every LED map learns from the start."""
-    return LossConfig(kind="pretext", clamp="relu", p_norm="softmax", led_aux=0.25)
+    auxiliary LED term (0.25: every LED map learns where P_n points) and the MIL term (1.0: the
+    LED maps learn to fire on lit LEDs before P_n points anywhere)."""
+    return LossConfig(
+        kind="pretext", clamp="relu", p_norm="softmax", led_aux=0.25, led_mil=1.0, mil_sharpness=4.0
+    )
 
 
 def recipe_augment() -> AugmentConfig:
@@ -116,6 +122,10 @@ class TrainConfig:
                 field="model.builder",
             )
         o = self.optim
+        if not self.loss.mil_sharpness > 0:
+            raise ConfigError(
+                f"must be > 0, got {self.loss.mil_sharpness}", field="loss.mil_sharpness"
+            )
         if o.epochs < 1:
             raise ConfigError(f"must be >= 1, got {o.epochs}", field="optim.epochs")
         if o.batch_size < 1:
@@ -124,7 +134,7 @@ class TrainConfig:
             raise ConfigError(f"must be > 0, got {o.lr}", field="optim.lr")
         if o.warmup_epochs < 0:
             raise ConfigError(f"must be >= 0, got {o.warmup_epochs}", field="optim.warmup_epochs")
-        for name in ("heading_start_epochs", "heading_ramp_epochs", "led_aux"):
+        for name in ("heading_start_epochs", "heading_ramp_epochs", "led_aux", "led_mil"):
             if getattr(self.loss, name) < 0:
                 raise ConfigError(
                     f"must be >= 0, got {getattr(self.loss, name)}", field=f"loss.{name}"
@@ -169,6 +179,8 @@ def compute_loss(
             p_norm=config.p_norm,
             heading_mix=mix,
             led_aux=config.led_aux,
+            led_mil=config.led_mil,
+            mil_sharpness=config.mil_sharpness,
             led_names=led_names,
         )
     return upperbound_loss(

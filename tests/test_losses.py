@@ -261,3 +261,24 @@ def test_led_aux_trains_led_maps_only() -> None:
     assert parts["pretext"].item() == pytest.approx(base_total.item(), rel=1e-6)
     expected = base_total.item() + 0.5 * parts["led_aux"].item()
     assert aux_total.item() == pytest.approx(expected, rel=1e-6)
+
+
+def test_led_mil_pools_led_maps_softly_and_leaves_p_and_psi_alone() -> None:
+    base_total, base = _grads()
+    mil_total, mil = _grads(led_mil=1.0, mil_sharpness=4.0)
+    for name in ("p_logit", "sin_raw", "cos_raw"):
+        torch.testing.assert_close(mil[name], base[name])
+    assert (mil["led_logit"] - base["led_logit"]).abs().max() > 1e-4
+    parts = mil["parts"]
+    assert mil_total.item() == pytest.approx(base_total.item() + parts["led_mil"].item(), rel=1e-6)
+    # The pooled logit of a map with one strong cell sits near that cell (soft max), so a lit LED
+    # anywhere in the image explains an "on" label.
+    out, _ = maps(B=1, n=1, h=4, w=4)
+    out.led_logit = torch.full((1, 1, 4, 4), -6.0)
+    out.led_logit[0, 0, 2, 1] = 6.0
+    on, off = torch.ones(1, 1), torch.zeros(1, 1)
+    mask = torch.ones(1, 1, dtype=torch.bool)
+    az = torch.zeros(1)
+    _, p_on = pretext_loss(out, on, mask, az, led_mil=1.0, mil_sharpness=8.0)
+    _, p_off = pretext_loss(out, off, mask, az, led_mil=1.0, mil_sharpness=8.0)
+    assert p_on["led_mil"] < 0.05 < 3.0 < p_off["led_mil"]
