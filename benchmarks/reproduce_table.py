@@ -172,7 +172,9 @@ def main() -> int:
                 epochs=epochs if kind == "pretext" else args.epochs or s["ub_epochs"],
                 batch_size=s["batch"],
                 lr=s["lr"],
-                warmup_epochs=0.25,  # a long warm-up only delays the pretext leaving chance
+                # A long warm-up only delays the pretext leaving chance; the Upperbound's position
+                # map trained worse with the short one (val E_uv 50 vs 28 px after two epochs).
+                warmup_epochs=0.25 if kind == "pretext" else 1.0,
             ),
             augment=recipe_augment(),
             run_dir=out / "runs" / f"{kind}_r{replica}",
