@@ -5,13 +5,17 @@ User errors (bad files, bad configs) print one line and exit with code 2, never 
 
 from __future__ import annotations
 
+import functools
+import json
 import sys
+from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 import tyro
 
-from ledpretext.errors import LedpretextError
+from ledpretext.configio import from_dict
+from ledpretext.errors import ConfigError, LedpretextError
 from ledpretext.evaluate import EvalConfig
 from ledpretext.synth import SynthConfig
 from ledpretext.train import TrainConfig
@@ -37,16 +41,28 @@ def info(recording: Annotated[Path, tyro.conf.Positional], rebuild_index: bool =
         print(rec.info().format())
 
 
-def train(config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes]) -> None:
-    """Train a Pretext (LED labels only) or Upperbound (u, v, psi labels) model."""
+# `arg(name="")` drops the `config.` prefix of this level only (`--data.recordings`, `--seed`);
+# tyro's OmitArgPrefixes would drop every level's prefix and clash (data.split.seed vs seed).
+Flat = tyro.conf.arg(name="")
+
+
+def train(config: Annotated[TrainConfig, Flat]) -> None:
+    """Train a Pretext (LED labels only) or Upperbound (u, v, psi labels) model.
+
+    `--config-file FILE` (first, a JSON TrainConfig as the dashboard's jobs write it) gives the
+    defaults; flags after it override them.
+    """
     from ledpretext.train import train as run_training
 
     best = run_training(config)
     print(f"best checkpoint: {best}")
 
 
-def eval(config: Annotated[EvalConfig, tyro.conf.OmitArgPrefixes]) -> None:  # noqa: A001
-    """Evaluate a checkpoint: per-sample table (Parquet) and summary with 95% CIs."""
+def eval(config: Annotated[EvalConfig, Flat]) -> None:  # noqa: A001
+    """Evaluate a checkpoint: per-sample table (Parquet) and summary with 95% CIs.
+
+    `--config-file FILE` (a JSON EvalConfig) gives the defaults; flags after it override them.
+    """
     from ledpretext.evaluate import evaluate
 
     summary = evaluate(config)
@@ -68,6 +84,8 @@ def serve(
     scene: bool = True,
     demo: bool = False,
     cache_mb: float = 512.0,
+    jobs: bool = True,
+    max_jobs: int = 1,
 ) -> None:
     """Serve the dashboard: belief maps, 3D scene and per-sample errors in the browser.
 
@@ -81,6 +99,8 @@ def serve(
         scene: Start the 3D scene (viser) on VISER_PORT.
         demo: First make the demo recording and checkpoint in DATA and RUNS (once).
         cache_mb: Bound of the on-disk cache of computed maps (RUNS/.cache/maps) [MiB].
+        jobs: Launch training and evaluation jobs from the page (RUNS/ledpretext.sqlite).
+        max_jobs: Jobs that run at once, each its own process.
     """
     from app.main import serve as run_server
     from app.settings import Settings
@@ -97,6 +117,8 @@ def serve(
             port=port,
             viser_port=viser_port if scene else None,
             cache_max_mb=cache_mb,
+            jobs=jobs,
+            max_jobs=max_jobs,
         )
     )
 
@@ -163,9 +185,30 @@ COMMANDS = {
 }
 
 
+# Sub-commands whose config can come from a JSON file (`--config-file`), and its dataclass.
+CONFIG_FILES: dict[str, type] = {"train": TrainConfig, "eval": EvalConfig}
+
+
+def with_config_file(argv: list[str]) -> tuple[dict[str, Callable[..., Any]], list[str]]:
+    """COMMANDS with the config of `argv`'s sub-command defaulting to `--config-file`'s content."""
+    if len(argv) < 3 or argv[0] not in CONFIG_FILES or argv[1] != "--config-file":
+        return COMMANDS, argv
+    command, path = argv[0], Path(argv[2])
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"cannot read {path}: {exc}", field="--config-file") from exc
+    config = from_dict(CONFIG_FILES[command], data)
+    return COMMANDS | {command: functools.partial(COMMANDS[command], config=config)}, [
+        command,
+        *argv[3:],
+    ]
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
-        tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog="ledpretext")
+        commands, args = with_config_file(list(sys.argv[1:] if argv is None else argv))
+        tyro.extras.subcommand_cli_from_dict(commands, args=args, prog="ledpretext")
     except LedpretextError as err:
         print(f"ledpretext: error: {err}", file=sys.stderr)
         return 2
