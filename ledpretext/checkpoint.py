@@ -89,6 +89,15 @@ def load_checkpoint(path: Path) -> Checkpoint:
         raise CheckpointError(f"checkpoint header is incomplete or malformed: {exc}", path) from exc
 
 
+def checkpoint_epoch(path: Path) -> int:
+    """The epoch a checkpoint was saved at, from its header alone (no tensor is read)."""
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            return int((f.metadata() or {})["epoch"])
+    except Exception as exc:  # missing, corrupt, or not one of ours
+        raise CheckpointError(f"cannot read the checkpoint's epoch: {exc}", path) from exc
+
+
 def check_led_layout(ckpt: Checkpoint, robot: RobotDescription, recording: Path | str) -> None:
     """A model only reads LEDs it was trained for: names and facing azimuths must match."""
     if ckpt.robot.led_names != robot.led_names:

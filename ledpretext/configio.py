@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import ast
 import dataclasses
+import inspect
+import io
+import textwrap
+import tokenize
 import types
 import typing
 from pathlib import Path
@@ -43,6 +48,9 @@ def from_dict(cls: type[T], data: Any, prefix: str = "") -> T:
         return cls(**kwargs)
     except TypeError as exc:
         raise ConfigError(str(exc), field=prefix.rstrip(".") or None) from exc
+    except ConfigError as exc:  # a __post_init__ check names its field relative to `cls`
+        field = f"{prefix}{exc.field}" if exc.field else prefix.rstrip(".") or None
+        raise ConfigError(exc.problem.removeprefix(f"{exc.field}: "), field=field) from exc
 
 
 def _convert(tp: Any, value: Any, field: str) -> Any:
@@ -99,3 +107,48 @@ def _convert(tp: Any, value: Any, field: str) -> Any:
             raise ConfigError(f"expected a string, got {value!r}", field=field)
         return value
     return value
+
+
+def field_docs(cls: type) -> dict[str, str]:
+    """Each field's comment in `cls`'s source: the one on its line(s), else the block above it.
+
+    The config dataclasses document every default in a comment (not a docstring), as nanoGPT's
+    config does; a generated form (the dashboard's Train form) shows these as its help texts.
+    """
+    try:
+        lines, _ = inspect.getsourcelines(cls)
+    except (OSError, TypeError):
+        return {}
+    source = textwrap.dedent("".join(lines))
+    comments: dict[int, str] = {}  # line (1-based in `source`) -> comment text
+    code_lines: set[int] = set()
+    for tok in tokenize.generate_tokens(io.StringIO(source).readline):
+        if tok.type == tokenize.COMMENT:
+            comments[tok.start[0]] = tok.string.lstrip("#").strip()
+        elif tok.type not in (tokenize.NL, tokenize.NEWLINE, tokenize.INDENT, tokenize.DEDENT):
+            code_lines.update(range(tok.start[0], tok.end[0] + 1))
+    out: dict[str, str] = {}
+    body = ast.parse(source).body[0]
+    # A comment block above a field also covers the fields of the same type right below it.
+    block, block_end, block_type = "", -1, ""
+    for node in getattr(body, "body", []):
+        if not (isinstance(node, ast.AnnAssign) and isinstance(node.target, ast.Name)):
+            block_end = -1
+            continue
+        annotation = ast.dump(node.annotation)
+        end = node.end_lineno or node.lineno
+        inline = [comments[n] for n in range(node.lineno, end + 1) if n in comments]
+        above = []
+        n = node.lineno - 1
+        while n in comments and n not in code_lines:  # a comment block of its own lines
+            above.insert(0, comments[n])
+            n -= 1
+        if above:
+            block, block_type = " ".join(above), annotation
+        elif node.lineno != block_end + 1 or annotation != block_type:
+            block = ""
+        block_end = end
+        text = " ".join(inline) or block
+        if text:
+            out[node.target.id] = text
+    return out

@@ -233,17 +233,14 @@ def apply_self_mask(images: np.ndarray, mask: tuple[float, float, float, float] 
     images[:, int(round(y0 * h)) : int(round(y1 * h)), int(round(x0 * w)) : int(round(x1 * w))] = 0
 
 
-def load_frames(
+def split_rows(
     recordings: Sequence[Recording],
     config: DataConfig,
     split: Split,
-    size: tuple[int, int],
     *,
     only_visible: bool | None = None,
-    progress: bool = True,
-) -> FrameSet:
-    """Decode the frames of one split from all recordings at `size` (W, H)."""
-    layout = led_layout(recordings)
+) -> list[tuple[Recording, pd.DataFrame]]:
+    """Per recording, the index rows of one split that `load_frames` decodes (nothing decoded)."""
     excluded = read_exclusions(config.exclude) if split == "train" else set()
     only_visible = config.only_visible if only_visible is None else only_visible
     tables = []
@@ -260,6 +257,21 @@ def load_frames(
         part["image_width"] = part["camera"].map(lambda c, r=rec: r.cameras[c].width)
         part["image_height"] = part["camera"].map(lambda c, r=rec: r.cameras[c].height)
         tables.append((rec, part))
+    return tables
+
+
+def load_frames(
+    recordings: Sequence[Recording],
+    config: DataConfig,
+    split: Split,
+    size: tuple[int, int],
+    *,
+    only_visible: bool | None = None,
+    progress: bool = True,
+) -> FrameSet:
+    """Decode the frames of one split from all recordings at `size` (W, H)."""
+    layout = led_layout(recordings)
+    tables = split_rows(recordings, config, split, only_visible=only_visible)
     n = sum(len(part) for _, part in tables)
     width, height = size
     images = np.zeros((n, height, width, 3), np.uint8)

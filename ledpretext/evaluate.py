@@ -10,7 +10,7 @@ import json
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
+from typing import BinaryIO, Literal
 
 import numpy as np
 import pandas as pd
@@ -19,8 +19,8 @@ import torch
 from ledpretext.baselines import DummyMean
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
 from ledpretext.configio import from_dict
-from ledpretext.data import DataConfig, FrameSet, load_frames
-from ledpretext.errors import CheckpointError, RecordingError
+from ledpretext.data import DataConfig, FrameSet, Split, load_frames, split_rows
+from ledpretext.errors import CheckpointError, ConfigError, RecordingError
 from ledpretext.metrics import heading_error, position_error, summarize
 from ledpretext.model import LedFCN, ModelConfig, build_model
 from ledpretext.recording import Recording
@@ -38,6 +38,10 @@ class EvalConfig:
     bootstrap: int = 2000  # bootstrap resamples for the 95% confidence intervals
     device: str = "auto"
     progress: bool = True
+
+    def validate(self) -> None:
+        if self.bootstrap < 1:
+            raise ConfigError(f"must be >= 1, got {self.bootstrap}", field="bootstrap")
 
 
 def load_model(ckpt: Checkpoint, device: torch.device | str = "cpu") -> tuple[LedFCN, str]:
@@ -102,6 +106,7 @@ def evaluate(config: EvalConfig) -> dict:
     """Evaluate a checkpoint; writes per_sample.parquet and summary.json, returns the summary."""
     from ledpretext.train import predict, resolve_device
 
+    config.validate()
     ckpt = load_checkpoint(config.checkpoint)
     data_cfg = from_dict(DataConfig, ckpt.config.get("data", {}), prefix="data.")
     paths = config.recordings or data_cfg.all_recordings()
@@ -111,7 +116,10 @@ def evaluate(config: EvalConfig) -> dict:
             check_led_layout(ckpt, robot, rec.path)
     device = resolve_device(config.device)
     model, p_norm = load_model(ckpt, device)
-    frames = _frames_for(recordings, data_cfg, config, model.input_size)
+    split_cfg, split = eval_split(recordings, data_cfg, config.split)
+    frames = load_frames(
+        recordings, split_cfg, split, model.input_size, only_visible=False, progress=config.progress
+    )
     if not bool(frames.visible.any()):
         names = ", ".join(str(p) for p in paths)
         raise RecordingError(f"no frame with a visible peer in the {config.split} split of {names}")
@@ -130,20 +138,59 @@ def evaluate(config: EvalConfig) -> dict:
     return summary
 
 
-def _frames_for(recordings, data_cfg: DataConfig, config: EvalConfig, size) -> FrameSet:
+def eval_split(
+    recordings: Sequence[Recording], data_cfg: DataConfig, split: str
+) -> tuple[DataConfig, Split]:
+    """The data config and split whose frames an evaluation reads: the checkpoint's own split of
+    its training recordings, or, for "all" or recordings the model never saw, every frame."""
     known = {Path(p).resolve() for p in data_cfg.all_recordings()}
     seen = all(Path(r.path).resolve() in known for r in recordings)
-    if config.split != "all" and seen:
-        return load_frames(
-            recordings, data_cfg, config.split, size, only_visible=False, progress=config.progress
-        )
-    # "all", or recordings the model never saw: every frame of them is a test frame.
+    if split != "all" and seen:
+        return data_cfg, split  # type: ignore[return-value]
     whole = DataConfig(
         test_recordings=tuple(r.path for r in recordings), self_mask=data_cfg.self_mask
     )
-    return load_frames(
-        recordings, whole, "test", size, only_visible=False, progress=config.progress
-    )
+    return whole, "test"
+
+
+def preflight(config: EvalConfig) -> Checkpoint:
+    """Every check `evaluate` makes before it runs the network, without decoding frames (for
+    launchers such as the dashboard): the checkpoint, the recordings, their LED layout, and a
+    split with at least one visible frame. Errors name the EvalConfig field at fault."""
+    config.validate()
+    try:
+        ckpt = load_checkpoint(config.checkpoint)
+        data_cfg = from_dict(DataConfig, ckpt.config.get("data", {}), prefix="data.")
+    except (CheckpointError, ConfigError) as exc:
+        raise ConfigError(exc.problem, field="checkpoint") from exc
+    paths = config.recordings or data_cfg.all_recordings()
+    if not paths:
+        raise ConfigError("the checkpoint names no recordings; give some", field="recordings")
+    recordings: list[Recording] = []
+    try:
+        for path in paths:
+            try:
+                recordings.append(Recording.open(path))
+            except RecordingError as exc:
+                raise ConfigError(f"{Path(path).name}: {exc.problem}", field="recordings") from exc
+        for rec in recordings:
+            for robot in rec.robots.values():
+                try:
+                    check_led_layout(ckpt, robot, rec.path)
+                except CheckpointError as exc:
+                    raise ConfigError(exc.problem, field="recordings") from exc
+        split_cfg, split = eval_split(recordings, data_cfg, config.split)
+        rows = split_rows(recordings, split_cfg, split, only_visible=True)
+        if not sum(len(part) for _, part in rows):
+            names = ", ".join(Path(p).name for p in paths)
+            raise ConfigError(
+                f"no frame with a visible peer in the {config.split} split of {names}",
+                field="split",
+            )
+    finally:
+        for rec in recordings:
+            rec.close()
+    return ckpt
 
 
 def dummy_mean_table(train: FrameSet, test: FrameSet, led_names: Sequence[str]) -> pd.DataFrame:
@@ -216,14 +263,15 @@ def table_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def point_plot(table: pd.DataFrame, path: Path) -> Path:
-    """The paper's point plot: median errors with 95% CI bars, one row per model."""
+def point_plot(table: pd.DataFrame, path: Path | BinaryIO) -> Path | BinaryIO:
+    """The paper's point plot: median errors with 95% CI bars, one row per model (PNG, to a file
+    or a binary stream)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, axes = plt.subplots(1, 2, figsize=(8, 0.6 + 0.5 * len(table)), sharey=True)
+    fig, axes = plt.subplots(1, 2, figsize=(8, 1.3 + 0.45 * len(table)), sharey=True)
     y = np.arange(len(table))[::-1]
     for ax, column, unit in zip(axes, ("E_uv", "E_psi"), ("px", "deg"), strict=True):
         centre = table[column].to_numpy()
@@ -235,7 +283,8 @@ def point_plot(table: pd.DataFrame, path: Path) -> Path:
     axes[0].set_yticks(y, table["model"])
     fig.suptitle("Median errors on visible test samples (95% CI)", fontsize=10)
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    if isinstance(path, Path):
+        path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120, format="png")
     plt.close(fig)
     return path

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -27,8 +29,8 @@ from ledpretext.checkpoint import (
     save_optimizer,
 )
 from ledpretext.configio import to_dict
-from ledpretext.data import DataConfig, FrameSet, led_layout, load_frames
-from ledpretext.errors import CheckpointError, ConfigError
+from ledpretext.data import DataConfig, FrameSet, led_layout, load_frames, split_rows
+from ledpretext.errors import CheckpointError, ConfigError, RecordingError
 from ledpretext.losses import pretext_loss, upperbound_loss
 from ledpretext.metrics import heading_error, position_error
 from ledpretext.model import MODELS, LedFCN, ModelConfig, ModelOutput, build_model
@@ -52,11 +54,11 @@ class LossConfig:
 @dataclass
 class OptimConfig:
     epochs: int = 15  # passes over the training split
-    batch_size: int = 32
+    batch_size: int = 32  # frames per optimizer step
     lr: float = 2e-3  # peak learning rate (AdamW), the reference code's
     weight_decay: float = 1e-4  # decoupled (AdamW)
     warmup_epochs: float = 1.0  # linear warm-up from 0, then cosine decay to `min_lr_ratio * lr`
-    min_lr_ratio: float = 0.05
+    min_lr_ratio: float = 0.05  # where the cosine decay ends, as a share of lr
     grad_clip: float = 1.0  # max global gradient norm; 0 disables
 
 
@@ -243,6 +245,7 @@ def train_epoch(
     epoch: int,
     generator: torch.Generator,
     device: torch.device,
+    progress: ProgressLog | None = None,
 ) -> dict[str, float]:
     model.train()
     o = config.optim
@@ -273,6 +276,8 @@ def train_epoch(
             if value.numel() == 1:
                 sums[name] = sums.get(name, 0.0) + value.item()
         bar.set_postfix(loss=f"{sums['loss'] / (step + 1):.4f}")
+        if progress is not None:
+            progress.step(epoch + 1, step + 1, steps, loss.item())
     return {f"train_{k}": v / steps for k, v in sums.items()} | {
         "lr": optimizer.param_groups[0]["lr"]
     }
@@ -287,9 +292,11 @@ def train(config: TrainConfig) -> Path:
     device = resolve_device(config.device)
     run_dir = Path(config.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    progress = ProgressLog(run_dir, config.optim.epochs)
+    progress.phase("loading")
 
     recordings = [Recording.open(p) for p in config.data.all_recordings()]
-    robot = led_layout(recordings)
+    robot = check_data(config, recordings)
     if config.model.n_leds != len(robot.leds):
         # The LED count is the recording's: a config built for another layout is corrected, noted.
         config.model.n_leds = len(robot.leds)
@@ -305,12 +312,6 @@ def train(config: TrainConfig) -> Path:
         only_visible=False,
         progress=config.progress,
     )
-    if len(train_set) < config.optim.batch_size:
-        raise ConfigError(
-            f"the training split has {len(train_set)} frames, fewer than one batch "
-            f"({config.optim.batch_size})",
-            field="data",
-        )
     azimuths = torch.as_tensor(robot.led_azimuths, dtype=torch.float32, device=device)
     mirror = _mirror_or_none(robot, config.augment)
     optimizer = torch.optim.AdamW(
@@ -319,6 +320,13 @@ def train(config: TrainConfig) -> Path:
     generator = torch.Generator().manual_seed(config.seed)
     start_epoch, best = _maybe_resume(config, run_dir, model, optimizer, generator)
     _write_json(run_dir / "config.json", to_dict(config))
+    progress.phase(
+        "training",
+        start_epoch=start_epoch,
+        epoch=start_epoch + 1,
+        step=0,
+        train_started=time.time(),
+    )
 
     for epoch in range(start_epoch, config.optim.epochs):
         started = time.perf_counter()
@@ -333,7 +341,9 @@ def train(config: TrainConfig) -> Path:
             epoch,
             generator,
             device,
+            progress,
         )
+        progress.phase("validating", epoch=epoch + 1)
         stats |= validate(model, val_set, config, azimuths, device) if len(val_set) else {}
         stats |= {
             "epoch": epoch + 1,
@@ -346,7 +356,46 @@ def train(config: TrainConfig) -> Path:
         best = min(best, selection)
         _log_epoch(run_dir, stats)
         _save(run_dir, model, config, robot, epoch + 1, stats, optimizer, generator, best, improved)
+    progress.phase("done", epoch=config.optim.epochs)
     return run_dir / "best.safetensors"
+
+
+def check_data(config: TrainConfig, recordings: Sequence[Recording]) -> RobotDescription:
+    """The recordings' LED layout, after what their indexes can tell before a frame is decoded:
+    one layout for all robots, mirror partners when flips are on, a split of at least one batch.
+    """
+    try:
+        robot = led_layout(recordings)
+    except RecordingError as exc:
+        where = f"{Path(exc.path).name}: " if exc.path else ""
+        raise ConfigError(where + exc.problem, field="data.recordings") from exc
+    _mirror_or_none(robot, config.augment)
+    n_train = sum(len(part) for _, part in split_rows(recordings, config.data, "train"))
+    if n_train < config.optim.batch_size:
+        raise ConfigError(
+            f"the training split has {n_train} frames, fewer than one batch "
+            f"({config.optim.batch_size})",
+            field="optim.batch_size",
+        )
+    return robot
+
+
+def preflight(config: TrainConfig) -> RobotDescription:
+    """Every check `train` makes before its first step, without decoding frames (for launchers
+    such as the dashboard, which reject a bad config before a job starts)."""
+    config.validate()
+    recordings = []
+    try:
+        for path in config.data.all_recordings():
+            try:
+                recordings.append(Recording.open(path))
+            except RecordingError as exc:
+                problem = f"{Path(path).name}: {exc.problem}"
+                raise ConfigError(problem, field="data.recordings") from exc
+        return check_data(config, recordings)
+    finally:
+        for rec in recordings:
+            rec.close()
 
 
 def _mirror_or_none(robot: RobotDescription, augment: AugmentConfig) -> torch.Tensor | None:
@@ -413,6 +462,64 @@ def _save(
 def _log_epoch(run_dir: Path, stats: dict[str, Any]) -> None:
     with open(run_dir / "metrics.jsonl", "a") as f:
         f.write(json.dumps(stats) + "\n")
+    # One line per epoch on stdout too: a run's log (a dashboard job's log file) tells its story.
+    shown = ("train_loss", "val_loss", "val_E_uv_px640", "val_E_psi_deg", "lr", "seconds")
+    parts = [f"{k} {stats[k]:.4g}" for k in shown if k in stats]
+    tqdm.write(f"epoch {stats['epoch']}: " + ", ".join(parts))
+
+
+class ProgressLog:
+    """Where a running training stands, for whoever watches it (the dashboard's jobs page).
+
+    `progress.json` holds the latest state (phase, epoch, step, running loss), replaced atomically;
+    `steps.jsonl` gets the mean training loss of the steps since its previous line. Both are
+    written at most every `interval_s` while training (phase changes at once), so a slow disk or a
+    tiny batch never makes the loop wait on them.
+    """
+
+    def __init__(self, run_dir: Path, epochs: int, interval_s: float = 1.0) -> None:
+        self.run_dir = Path(run_dir)
+        self.epochs = epochs
+        self.interval_s = interval_s
+        self.started = time.time()
+        self._last = -math.inf
+        self._state: dict[str, Any] = {"phase": "loading", "epoch": 0, "step": 0, "steps": 0}
+        self._epoch_loss = (0.0, 0)  # (sum, steps) of the current epoch
+        self._pending = (0.0, 0)  # (sum, steps) since the last steps.jsonl line
+
+    def phase(self, phase: str, **fields: Any) -> None:
+        self._state |= {"phase": phase, **fields}
+        self._write()
+
+    def step(self, epoch: int, step: int, steps: int, loss: float) -> None:
+        if self._state.get("epoch") != epoch:
+            self._epoch_loss = (0.0, 0)
+        total, count = self._epoch_loss
+        self._epoch_loss = (total + loss, count + 1)
+        pending, n = self._pending
+        self._pending = (pending + loss, n + 1)
+        self._state |= {"phase": "training", "epoch": epoch, "step": step, "steps": steps}
+        self._state["loss"] = self._epoch_loss[0] / self._epoch_loss[1]
+        if time.monotonic() - self._last >= self.interval_s or step == steps:
+            self._append_steps()
+            self._write()
+
+    def _append_steps(self) -> None:
+        pending, n = self._pending
+        if not n:
+            return
+        line = {k: self._state[k] for k in ("epoch", "step", "steps")}
+        line |= {"loss": pending / n, "time": time.time()}
+        with open(self.run_dir / "steps.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+        self._pending = (0.0, 0)
+
+    def _write(self) -> None:
+        self._last = time.monotonic()
+        data = self._state | {"epochs": self.epochs, "started": self.started, "time": time.time()}
+        tmp = self.run_dir / "progress.json.tmp"
+        tmp.write_text(json.dumps(data))
+        os.replace(tmp, self.run_dir / "progress.json")
 
 
 def _write_json(path: Path, data: Any) -> None:
