@@ -1,0 +1,340 @@
+"""The Train and Evaluate forms, generated from the config dataclasses, and the checks that turn
+what a form (or an API call) sends into a config before any job starts.
+
+A form is the dataclass' fields, nested sections and all, with the defaults and the comments of
+the source as help texts; only what the launcher decides itself (where results go, resuming,
+progress bars, the LED count the recordings dictate) is left out. What comes back is merged onto
+the defaults, recording and checkpoint ids are turned into files below the data and runs folders,
+and the library's own preflight checks run; every refusal is a ConfigError naming the field.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import re
+import time
+import types
+import typing
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from app.paths import NotListed, PathRefused, resolve_id
+from ledpretext.configio import field_docs, from_dict, to_dict
+from ledpretext.errors import ConfigError, LedpretextError
+from ledpretext.evaluate import EvalConfig
+from ledpretext.evaluate import preflight as eval_preflight
+from ledpretext.model import MODELS, ModelConfig
+from ledpretext.train import TrainConfig
+from ledpretext.train import preflight as train_preflight
+
+# Fields the launcher sets itself, per dataclass.
+HIDDEN: dict[type, frozenset[str]] = {
+    TrainConfig: frozenset({"run_dir", "resume", "progress"}),
+    ModelConfig: frozenset({"n_leds"}),  # the recordings' LED count (checked if given)
+    EvalConfig: frozenset({"out_dir", "progress"}),
+}
+# Free-text fields that only take a few values.
+CHOICES: dict[str, tuple[str, ...]] = {
+    "model.builder": tuple(MODELS),
+    "device": ("auto", "cpu", "cuda"),
+}
+RECORDING_LISTS = (
+    "data.recordings",
+    "data.train_recordings",
+    "data.val_recordings",
+    "data.test_recordings",
+)
+SECTIONS = {
+    "data": "Data",
+    "model": "Model",
+    "loss": "Loss",
+    "optim": "Optimization",
+    "augment": "Augmentations",
+    "": "Run",
+}
+NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,79}")
+NAME_HELP = "letters, digits, '.', '_', '-' (up to 80), starting with a letter or digit"
+
+
+@dataclass(frozen=True)
+class FormField:
+    path: str  # dotted path in the config: "optim.epochs"
+    label: str
+    kind: str  # int | float | bool | choice | text | recordings | checkpoint | numbers
+    default: Any
+    help: str
+    section: str  # first path component ("" for top-level fields)
+    choices: tuple[Any, ...] | None = None
+    nullable: bool = False  # empty means None
+    count: int | None = None  # "numbers": how many
+
+
+def default_dict(cls: type) -> dict[str, Any]:
+    """The defaults of a config dataclass as `to_dict` values (None for a required field)."""
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        if f.default is not dataclasses.MISSING:
+            out[f.name] = to_dict(f.default)
+        elif f.default_factory is not dataclasses.MISSING:
+            out[f.name] = to_dict(f.default_factory())
+        else:
+            out[f.name] = None
+    return out
+
+
+def form_fields(
+    cls: type, defaults: dict[str, Any] | None = None, prefix: str = ""
+) -> list[FormField]:
+    """The form of config dataclass `cls`: one field per leaf, nested dataclasses flattened."""
+    defaults = default_dict(cls) if defaults is None else defaults
+    hints = typing.get_type_hints(cls)
+    docs = field_docs(cls)
+    out: list[FormField] = []
+    for f in dataclasses.fields(cls):
+        if f.name in HIDDEN.get(cls, ()):
+            continue
+        path = f"{prefix}{f.name}"
+        tp = hints[f.name]
+        if dataclasses.is_dataclass(tp):
+            out += form_fields(tp, defaults.get(f.name) or default_dict(tp), f"{path}.")  # type: ignore[arg-type]
+            continue
+        kind, choices, nullable, count = _widget(path, tp)
+        out.append(
+            FormField(
+                path=path,
+                label=f.name.replace("_", " "),
+                kind=kind,
+                default=defaults.get(f.name),
+                help=docs.get(f.name, ""),
+                section=path.split(".", 1)[0] if "." in path else "",
+                choices=choices,
+                nullable=nullable,
+                count=count,
+            )
+        )
+    return out
+
+
+def _widget(path: str, tp: Any) -> tuple[str, tuple[Any, ...] | None, bool, int | None]:
+    """(kind, choices, nullable, count) of a field's type."""
+    nullable = False
+    args = typing.get_args(tp)
+    if typing.get_origin(tp) in (typing.Union, types.UnionType) and type(None) in args:
+        nullable = True
+        rest = [a for a in args if a is not type(None)]
+        tp = rest[0] if len(rest) == 1 else tp
+        args = typing.get_args(tp)
+    origin = typing.get_origin(tp)
+    if origin is typing.Literal:
+        return "choice", args, nullable, None
+    if path in CHOICES:
+        return "choice", CHOICES[path], nullable, None
+    if origin is tuple:
+        if len(args) == 2 and args[1] is Ellipsis and args[0] is Path:
+            return "recordings", None, nullable, None
+        if args and all(a is float for a in args):
+            return "numbers", None, nullable, len(args)
+    if tp is Path:
+        return ("checkpoint" if path == "checkpoint" else "text"), None, nullable, None
+    if tp in (bool, int, float):
+        return tp.__name__, None, nullable, None
+    return "text", None, nullable, None
+
+
+def train_form() -> list[FormField]:
+    return form_fields(TrainConfig)
+
+
+def eval_form() -> list[FormField]:
+    return form_fields(EvalConfig)
+
+
+# --- what comes back ---
+
+
+def merge(base: dict[str, Any], given: dict[str, Any]) -> dict[str, Any]:
+    """`given` over `base`, nested objects merged key by key."""
+    out = dict(base)
+    for key, value in given.items():
+        if isinstance(value, dict) and isinstance(out.get(key), dict):
+            out[key] = merge(out[key], value)
+        else:
+            out[key] = value
+    return out
+
+
+def lookup(data: dict[str, Any], path: str) -> tuple[bool, Any]:
+    """(present, value) of a dotted path in nested dicts."""
+    node: Any = data
+    for part in path.split("."):
+        if not isinstance(node, dict) or part not in node:
+            return False, None
+        node = node[part]
+    return True, node
+
+
+def refuse_hidden(cls: type, given: dict[str, Any], prefix: str = "") -> None:
+    """A field the launcher sets itself may not come from the client."""
+    hints = typing.get_type_hints(cls)
+    reasons = {
+        "run_dir": "is set by the run name ('name')",
+        "out_dir": "is set by the evaluation name ('name')",
+        "resume": "is the Resume action of a job, not a field",
+        "progress": "is off for jobs: their progress goes to progress.json",
+    }
+    for key, value in given.items():
+        if key in HIDDEN.get(cls, ()) and key != "n_leds":
+            raise ConfigError(reasons.get(key, "is set by the launcher"), field=f"{prefix}{key}")
+        tp = hints.get(key)
+        if tp is not None and dataclasses.is_dataclass(tp) and isinstance(value, dict):
+            refuse_hidden(tp, value, f"{prefix}{key}.")  # type: ignore[arg-type]
+
+
+def check_name(name: str, field: str = "name") -> str:
+    if not NAME.fullmatch(name):
+        raise ConfigError(f"{name!r} is not a usable name: {NAME_HELP}", field=field)
+    return name
+
+
+class Launcher:
+    """Turns form data into configs whose files lie below the data and runs folders."""
+
+    def __init__(self, data_dir: Path, runs_dir: Path, busy: typing.Callable[[str], bool]):
+        self.data_dir = Path(data_dir).resolve()
+        self.runs_dir = Path(runs_dir).resolve()
+        self.busy = busy  # out_dir (runs-relative) -> a queued or running job writes there
+
+    def recording(self, recording_id: Any, field: str) -> str:
+        if not isinstance(recording_id, str):
+            raise ConfigError(f"expected a recording id, got {recording_id!r}", field=field)
+        try:
+            return str(resolve_id(self.data_dir, recording_id, ".mcap", "recording"))
+        except PathRefused as exc:
+            raise ConfigError(str(exc), field=field) from exc
+        except NotListed:
+            raise ConfigError(
+                f"unknown recording {recording_id!r}: no such file below the data folder",
+                field=field,
+            ) from None
+
+    def recordings(self, data: dict[str, Any], path: str) -> None:
+        """Replace the recording ids at `path` (a list) by their files, in place."""
+        present, ids = lookup(data, path)
+        if not present or ids is None:
+            return
+        if not isinstance(ids, list):
+            raise ConfigError(f"expected a list of recording ids, got {ids!r}", field=path)
+        *parents, key = path.split(".")
+        node = data
+        for part in parents:
+            node = node[part]
+        node[key] = [self.recording(i, path) for i in ids]
+
+    # --- training ---
+
+    def train_config(self, name: str | None, given: Any) -> tuple[str, TrainConfig]:
+        """(run name, config) of a training launched with form data `given`."""
+        if not isinstance(given, dict):
+            raise ConfigError("expected an object of config fields", field="config")
+        refuse_hidden(TrainConfig, given)
+        data = merge(to_dict(TrainConfig()), given)
+        for path in RECORDING_LISTS:
+            self.recordings(data, path)
+        present, exclude = lookup(data, "data.exclude")
+        if present and exclude not in (None, ""):
+            data["data"]["exclude"] = self._runs_file(exclude, "data.exclude")
+        elif present:
+            data["data"]["exclude"] = None
+        config = from_dict(TrainConfig, data)
+        name = check_name(name or default_run_name(config))
+        if (self.runs_dir / name).exists() or self.busy(name):
+            raise ConfigError(
+                f"the runs folder already has a run {name!r}; pick another name, or resume "
+                "that run's job",
+                field="name",
+            )
+        config.run_dir = self.runs_dir / name
+        config.progress = False
+        try:
+            robot = train_preflight(config)
+        except ConfigError:
+            raise
+        except LedpretextError as exc:
+            raise ConfigError(exc.problem, field="data.recordings") from exc
+        n_leds = len(robot.leds)
+        given_leds, value = lookup(given, "model.n_leds")
+        if given_leds and value != n_leds:
+            raise ConfigError(
+                f"the recordings' robots have {n_leds} LEDs ({', '.join(robot.led_names)}), "
+                f"not {value}; leave it out to take theirs",
+                field="model.n_leds",
+            )
+        config.model.n_leds = n_leds
+        return name, config
+
+    def _runs_file(self, file_id: Any, field: str) -> str:
+        if not isinstance(file_id, str):
+            raise ConfigError(f"expected a file id below the runs folder, got {file_id!r}", field)
+        try:
+            return str(resolve_id(self.runs_dir, file_id, "", "file"))
+        except (PathRefused, NotListed) as exc:
+            raise ConfigError(str(exc), field=field) from exc
+
+    # --- evaluation ---
+
+    def eval_config(self, name: str | None, given: Any) -> tuple[str, EvalConfig, str]:
+        """(evaluation name, config, output folder relative to the runs folder)."""
+        if not isinstance(given, dict):
+            raise ConfigError("expected an object of config fields", field="config")
+        refuse_hidden(EvalConfig, given)
+        data = merge(default_dict(EvalConfig), given)
+        checkpoint_id = data.get("checkpoint")
+        if not isinstance(checkpoint_id, str) or not checkpoint_id:
+            raise ConfigError("pick a checkpoint", field="checkpoint")
+        try:
+            checkpoint = resolve_id(self.runs_dir, checkpoint_id, ".safetensors", "checkpoint")
+        except PathRefused as exc:
+            raise ConfigError(str(exc), field="checkpoint") from exc
+        except NotListed:
+            raise ConfigError(
+                f"unknown checkpoint {checkpoint_id!r}: no such file below the runs folder",
+                field="checkpoint",
+            ) from None
+        data["checkpoint"] = str(checkpoint)
+        self.recordings(data, "recordings")
+        config = from_dict(EvalConfig, data)
+        config.progress = False
+        eval_preflight(config)
+        run = (
+            checkpoint.parent.parent
+            if checkpoint.parent.name == "checkpoints"
+            else checkpoint.parent
+        )
+        base = run.relative_to(self.runs_dir) / "eval"
+        if name:
+            name = check_name(name)
+            out = (base / name).as_posix()
+            if (self.runs_dir / out).exists() or self.busy(out):
+                raise ConfigError(f"the run already has an evaluation {name!r}", field="name")
+        else:
+            stem = default_eval_name(checkpoint, config)
+            name, k = stem, 1
+            while (self.runs_dir / base / name).exists() or self.busy((base / name).as_posix()):
+                k += 1
+                name = f"{stem}-{k}"
+            out = (base / name).as_posix()
+        config.out_dir = self.runs_dir / out
+        return name, config, out
+
+
+def default_run_name(config: TrainConfig) -> str:
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    return f"{config.loss.kind}-{config.model.builder}-s{config.seed}-{stamp}"
+
+
+def default_eval_name(checkpoint: Path, config: EvalConfig) -> str:
+    parts = [checkpoint.stem, config.split]
+    if config.recordings:
+        parts.append("+".join(Path(p).stem for p in config.recordings))
+    return re.sub(r"[^A-Za-z0-9._-]", "_", "-".join(parts))[:80]
