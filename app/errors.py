@@ -5,6 +5,7 @@ from __future__ import annotations
 from fastapi import FastAPI, Request
 from fastapi.responses import JSONResponse
 
+from app.jobs.store import JobNotFound, JobStateError
 from app.paths import NotListed, PathRefused
 from ledpretext.errors import CheckpointError, ConfigError, LedpretextError, RecordingError
 
@@ -28,6 +29,8 @@ def bad_request(detail: str) -> ApiError:
 STATUS = (
     (PathRefused, 400),
     (NotListed, 404),
+    (JobNotFound, 404),
+    (JobStateError, 409),  # the job's state does not allow it (cancel a finished job, ...)
     (CheckpointError, 409),  # the checkpoint does not fit the recording, or is unreadable
     (RecordingError, 422),
     (ConfigError, 422),
@@ -46,6 +49,9 @@ def install(app: FastAPI) -> None:
 
 def _handler(status: int):
     async def handle(_: Request, exc: Exception) -> JSONResponse:
-        return JSONResponse({"detail": str(exc).splitlines()[0]}, status_code=status)
+        body: dict[str, str] = {"detail": (str(exc).splitlines() or [type(exc).__name__])[0]}
+        if isinstance(exc, ConfigError) and exc.field:
+            body["field"] = exc.field  # a form shows the message next to this field
+        return JSONResponse(body, status_code=status)
 
     return handle

@@ -12,7 +12,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from app import errors
-from app.routers import evals, frames, meta, recordings, scene, videos
+from app.routers import compare, evals, frames, jobs, meta, recordings, scene, videos
 from app.security import AccessMiddleware
 from app.settings import Settings
 from app.state import build_services
@@ -41,7 +41,7 @@ def create_app(settings: Settings | None = None, *, start_scene: bool = True) ->
     )
     app.state.services = services
     errors.install(app)
-    for module in (meta, recordings, frames, evals, scene, videos):
+    for module in (meta, recordings, frames, evals, scene, videos, jobs, compare):
         app.include_router(module.router, prefix="/api")
 
     @app.get("/", include_in_schema=False)
@@ -74,3 +74,9 @@ def serve(settings: Settings) -> None:
     if resolved.exposed:
         print(f"  bound to {resolved.host}: every request needs the token above")
     uvicorn.run(app, host=resolved.host, port=resolved.port, log_level="warning")
+    job_service = app.state.services.jobs
+    running = job_service.runner.running_pids() if job_service is not None else {}
+    if running:
+        listed = ", ".join(f"{job} (pid {pid})" for job, pid in running.items())
+        print(f"jobs still running: {listed}; the next `ledpretext serve` on {resolved.runs_dir} "
+              "watches them again")  # fmt: skip

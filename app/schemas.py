@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import BaseModel, Field
 
@@ -213,3 +213,169 @@ class VideoJob(BaseModel):
 
 class ErrorResponse(BaseModel):
     detail: str
+    field: str | None = Field(default=None, description="the config field at fault, if any")
+
+
+# --- jobs ---
+
+JobKind = Literal["train", "eval"]
+JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
+
+
+class FormFieldInfo(BaseModel):
+    """One field of a launch form, generated from the config dataclass."""
+
+    path: str = Field(description="dotted path in the config, e.g. optim.epochs")
+    label: str
+    kind: Literal["int", "float", "bool", "choice", "text", "recordings", "checkpoint", "numbers"]
+    default: Any
+    help: str = Field(description="the comment on the field in the dataclass' source")
+    section: str = Field(description="first path component; '' for top-level fields")
+    choices: list[Any] | None = None
+    nullable: bool = Field(description="an empty value means None")
+    count: int | None = Field(default=None, description="numbers: how many")
+
+
+class FormSection(BaseModel):
+    name: str
+    title: str
+    fields: list[FormFieldInfo]
+
+
+class FormSchema(BaseModel):
+    kind: JobKind
+    config: str = Field(description="the dataclass the form fills in")
+    name_help: str = Field(description="what a run / evaluation name may hold")
+    sections: list[FormSection]
+
+
+class JobRequest(BaseModel):
+    """A job to launch: a name for what it writes and config fields over the defaults."""
+
+    name: str | None = Field(
+        default=None, description="run name (train) or evaluation name (eval); default: derived"
+    )
+    config: dict[str, Any] = Field(
+        default_factory=dict,
+        description="config fields, nested as the dataclass (recordings and checkpoints by id)",
+    )
+
+
+class ResumeRequest(BaseModel):
+    epochs: int | None = Field(
+        default=None, description="train to this many epochs in all (default: the config's)"
+    )
+
+
+class JobCheck(BaseModel):
+    """A config that passed every check: what the job would run."""
+
+    kind: JobKind
+    name: str
+    out_dir: str = Field(description="folder it writes, relative to the runs folder")
+    config: dict[str, Any]
+
+
+class JobProgress(BaseModel):
+    phase: str = Field(description="loading | training | validating | evaluating | done | ...")
+    epoch: int = Field(description="epoch being trained (1-based)")
+    epochs: int
+    step: int = Field(description="steps done in that epoch")
+    steps: int
+    loss: float | None = Field(description="running mean training loss of that epoch")
+    fraction: float = Field(description="share of the whole job done, 0..1")
+    eta_s: float | None = Field(description="seconds left, while it runs")
+    elapsed_s: float | None
+    updated_at: float | None
+
+
+class Job(BaseModel):
+    id: str
+    kind: JobKind
+    state: JobState
+    name: str
+    out_dir: str = Field(description="the run (train) or evaluation (eval) folder it writes")
+    created_at: float = Field(description="unix seconds")
+    started_at: float | None
+    finished_at: float | None
+    exit_code: int | None = Field(description="negative: killed by that signal")
+    pid: int | None
+    cancel_requested: bool
+    error: str | None
+    note: str | None
+    resumed_from: str | None
+    config: dict[str, Any]
+    outputs: dict[str, Any] = Field(
+        description="train: run, best, last, checkpoints, epochs_done; eval: eval, summary"
+    )
+    progress: JobProgress | None
+    resumable: bool = Field(description="a failed or cancelled training with a checkpoint")
+
+
+class JobLog(BaseModel):
+    lines: list[str]
+    size: int = Field(description="bytes in the log file")
+
+
+class JobCurves(BaseModel):
+    epochs: list[dict[str, Any]] = Field(description="metrics.jsonl rows, one per epoch")
+    steps: list[dict[str, Any]] = Field(description="steps.jsonl rows: mean loss between writes")
+
+
+# --- runs comparison ---
+
+
+class CompareRow(BaseModel):
+    """One row of Table I: a model (its replicas grouped) with median errors and 95% CIs."""
+
+    model: str
+    replicas: int
+    members: list[str] = Field(description="evaluation ids of the replicas")
+    E_uv: float | None
+    E_uv_lo: float | None
+    E_uv_hi: float | None
+    E_uv_replicas: str
+    E_psi: float | None
+    E_psi_lo: float | None
+    E_psi_hi: float | None
+    E_psi_replicas: str
+    n_visible: int
+
+
+class CompareTable(BaseModel):
+    rows: list[CompareRow]
+    markdown: str = Field(description="the table as Markdown, as the benchmarks print it")
+
+
+class RankedFrame(BaseModel):
+    row: int
+    t_s: float
+    camera: str
+    E_uv_a: float | None
+    E_uv_b: float | None
+    E_psi_a: float | None
+    E_psi_b: float | None
+    delta: float = Field(description="B's error minus A's, in the ranking's metric")
+
+
+class FrameRanking(BaseModel):
+    a: str
+    b: str
+    a_eval: str
+    b_eval: str
+    recording: str
+    by: Literal["E_uv", "E_psi"]
+    compared: int = Field(description="visible frames both evaluations cover")
+    worse: int = Field(description="of them, frames where B's error is larger")
+    rows: list[RankedFrame]
+
+
+class EpochCheckpoint(BaseModel):
+    checkpoint: str
+    epoch: int
+    metrics: dict[str, float | None]
+
+
+class Evolution(BaseModel):
+    run: str
+    checkpoints: list[EpochCheckpoint]

@@ -34,6 +34,9 @@ class Settings:
     memory_cache_items: int = 256  # maps kept in memory as well (hot frames during playback)
     device: str = "cpu"  # torch device for inference
     torch_threads: int = 1  # torch CPU threads for inference (one request at a time per model)
+    max_jobs: int = 1  # training / evaluation jobs that run at once (each is its own process)
+    job_cancel_grace_s: float = 15.0  # a cancelled job gets SIGTERM, then SIGKILL after this
+    jobs: bool = True  # launch jobs from the page (needs a writable runs folder)
 
     @property
     def exposed(self) -> bool:
@@ -57,6 +60,8 @@ class Settings:
             raise ConfigError(
                 "must be 8-256 URL-safe characters (letters, digits, . _ ~ -)", field=TOKEN_ENV
             )
+        if self.max_jobs < 1:
+            raise ConfigError(f"must be >= 1, got {self.max_jobs}", field="max_jobs")
         return dataclasses.replace(
             self,
             data_dir=Path(self.data_dir).expanduser().resolve(),

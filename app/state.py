@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import sqlite3
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
+from app.jobs.service import Jobs
 from app.services.cache import MapCache
 from app.services.catalog import Catalog
 from app.services.frames import FrameService
@@ -23,8 +25,12 @@ class Services:
     frames: FrameService
     videos: VideoJobs
     scene: Scene | None  # None when the 3D scene is disabled
+    jobs: Jobs | None  # None when jobs are off (settings.jobs, or an unwritable runs folder)
+    jobs_off_reason: str | None = None
 
     def close(self) -> None:
+        if self.jobs is not None:
+            self.jobs.close()  # running jobs go on; the next server adopts them
         self.videos.close()
         if self.scene is not None:
             self.scene.close()
@@ -43,6 +49,7 @@ def build_services(settings: Settings, start_scene: bool = True) -> Services:
         from app.scene import Scene
 
         scene = Scene(settings.host, settings.viser_port, settings.token)
+    jobs, reason = _jobs(settings)
     return Services(
         settings=settings,
         catalog=catalog,
@@ -50,4 +57,22 @@ def build_services(settings: Settings, start_scene: bool = True) -> Services:
         frames=FrameService(catalog, cache),
         videos=VideoJobs(settings.exports_dir),
         scene=scene,
+        jobs=jobs,
+        jobs_off_reason=reason,
     )
+
+
+def _jobs(settings: Settings) -> tuple[Jobs | None, str | None]:
+    """The job runner, started (reconciling what an earlier server left), or why there is none."""
+    if not settings.jobs:
+        return None, "jobs are off (started with --no-jobs)"
+    try:
+        jobs = Jobs(
+            settings.data_dir,
+            settings.runs_dir,
+            max_parallel=settings.max_jobs,
+            cancel_grace_s=settings.job_cancel_grace_s,
+        )
+    except (OSError, sqlite3.Error) as exc:  # a read-only runs folder still serves the viewer
+        return None, f"jobs need a writable runs folder ({settings.runs_dir}): {exc}"
+    return jobs, None
