@@ -37,7 +37,9 @@ export function setEvals(evals) {
   evalSelect.innerHTML = evals.length
     ? evals.map((e) => `<option value="${e.id}">${e.id} (${e.rows} rows)</option>`).join("")
     : `<option value="">no evaluations under the runs folder</option>`;
-  if (evals.length) selectEval(evals[0].id);
+  // Keep the evaluation shown when the list is refreshed (a job added one).
+  const keep = evals.find((e) => e.id === view.eval);
+  if (evals.length) selectEval(keep ? keep.id : evals[0].id);
 }
 
 export function selectEval(id) {

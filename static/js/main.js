@@ -9,6 +9,9 @@ import { initScene } from "./scene.js";
 import "./export.js";
 import { setEvals } from "./errors.js";
 import { setPlotEvals } from "./plots.js";
+import { initLaunch } from "./train.js";
+import { initJobs } from "./jobs.js";
+import "./compare.js";
 
 const recordingSelect = document.getElementById("recording");
 const cameraSelect = document.getElementById("camera");
@@ -125,6 +128,26 @@ function selectTab(name) {
   document.querySelectorAll(".tabs button").forEach((b) => b.classList.toggle("active", b.dataset.tab === name));
   document.querySelectorAll(".tab").forEach((t) => t.classList.toggle("active", t.id === `tab-${name}`));
   if (name === "viewer") emit("view");
+  emit("tab", name);
+}
+
+// Jobs write checkpoints and evaluations: fetch the lists again, keeping what is chosen.
+let refreshing = null;
+async function refreshCatalog() {
+  if (refreshing) return refreshing;
+  refreshing = (async () => {
+    const [checkpoints, evals] = await Promise.all([getJSON("checkpoints"), getJSON("evals")]);
+    Object.assign(state, { checkpoints, evals });
+    const chosen = checkpointSelect.value;
+    fillCheckpoints();
+    checkpointSelect.value = state.checkpoints.some((c) => c.id === chosen) ? chosen : "";
+    setEvals(state.evals);
+    setPlotEvals(state.evals);
+    emit("catalog");
+  })().finally(() => {
+    refreshing = null;
+  });
+  return refreshing;
 }
 
 async function main() {
@@ -145,6 +168,8 @@ async function main() {
   initScene(state.config);
   setEvals(state.evals);
   setPlotEvals(state.evals);
+  await initLaunch().catch((err) => setStatus(`launch forms: ${err.message}`, true));
+  initJobs();
   if (!state.recordings.length) {
     setStatus("no recordings (*.mcap) under the data folder", true);
     return;
@@ -192,6 +217,15 @@ ledSelect.addEventListener("change", () => {
 document.querySelectorAll(".tabs button").forEach((b) => b.addEventListener("click", () => selectTab(b.dataset.tab)));
 
 on("row", writeHash);
+on("select-tab", selectTab);
+on("catalog-refresh", () => refreshCatalog().catch((err) => setStatus(err.message, true)));
+on("open-checkpoint", async (id) => {
+  await refreshCatalog();
+  selectTab("viewer");
+  state.checkpoint = id;
+  checkpointSelect.value = id;
+  if (state.recording) await loadTimeline(currentRow());
+});
 on("open", async ({ recording, row, camera, peer, checkpoint }) => {
   selectTab("viewer");
   await selectRecording(recording, { camera, peer, row, checkpoint: checkpoint ?? state.checkpoint });

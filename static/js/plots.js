@@ -14,10 +14,11 @@ const KINDS = [
 ];
 
 export function setPlotEvals(evals) {
+  const keep = evals.find((e) => e.id === select.value);
   select.innerHTML = evals.length
     ? evals.map((e) => `<option value="${e.id}">${e.id}</option>`).join("")
     : `<option value="">no evaluations under the runs folder</option>`;
-  if (evals.length) show(evals[0].id);
+  if (evals.length) show(keep ? keep.id : evals[0].id);
 }
 
 function card(title, value, sub = "") {
