@@ -6,6 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 import torch
@@ -179,3 +180,96 @@ def test_learning_rate_schedule_warms_up_then_decays() -> None:
     assert lrs[0] < lrs[50] < lrs[99] == pytest.approx(1e-3)
     assert lrs[-1] == pytest.approx(1e-4, rel=0.01)
     assert all(a >= b for a, b in zip(lrs[100:], lrs[101:], strict=False))
+
+
+# --- what launchers use: the CLI with a config file, preflight checks, progress ---
+
+
+def test_cli_train_takes_a_config_file_and_flags_override_it(
+    tiny_recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from ledpretext.cli import main
+    from ledpretext.configio import to_dict
+
+    config = tiny_config(tiny_recording, tmp_path / "cli")
+    config.optim.epochs = 5
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(to_dict(config)))
+    assert main(["train", "--config-file", str(path), "--optim.epochs", "1"]) == 0
+    assert [m["epoch"] for m in read_metrics(tmp_path / "cli")] == [1]
+    assert "epoch 1: train_loss" in capsys.readouterr().out  # one line per epoch on stdout
+    assert main(["train", "--config-file", str(tmp_path / "missing.json")]) == 2
+    assert "--config-file: cannot read" in capsys.readouterr().err
+    with pytest.raises(SystemExit) as exit_:  # the flags tyro makes for nested configs
+        main(["train", "--help"])
+    assert exit_.value.code == 0
+    shown = capsys.readouterr().out
+    assert "--data.recordings" in shown and "--optim.epochs" in shown and "--seed" in shown
+
+
+def test_preflight_refuses_what_train_would_refuse_before_decoding(tiny_recording: Path) -> None:
+    from ledpretext.train import preflight
+
+    config = tiny_config(tiny_recording, Path("unused"))
+    assert preflight(config).led_names == ("bf", "bb", "tl", "tr")
+    config.optim.batch_size = 100_000
+    with pytest.raises(ConfigError, match="fewer than one batch") as err:
+        preflight(config)
+    assert err.value.field == "optim.batch_size"
+    config.optim.batch_size = 16
+    config.data.recordings = (tiny_recording.with_name("missing.mcap"),)
+    with pytest.raises(ConfigError) as err:
+        preflight(config)
+    assert err.value.field == "data.recordings"
+
+
+def test_training_reports_its_progress(trained_run: Path, tmp_path: Path) -> None:
+    from ledpretext.train import ProgressLog
+
+    progress = json.loads((trained_run / "progress.json").read_text())
+    assert progress["phase"] == "done" and progress["epochs"] == 2
+    steps = [json.loads(x) for x in (trained_run / "steps.jsonl").read_text().splitlines()]
+    assert steps and steps[-1]["epoch"] == 2 and steps[-1]["step"] == steps[-1]["steps"]
+    log = ProgressLog(tmp_path, epochs=3, interval_s=3600)  # writes at phase changes, epoch ends
+    log.phase("training", epoch=1, step=0)
+    log.step(1, 1, 2, 0.5)  # throttled: not written
+    assert json.loads((tmp_path / "progress.json").read_text())["step"] == 0
+    log.step(1, 2, 2, 0.3)  # the last step of an epoch is always written
+    state = json.loads((tmp_path / "progress.json").read_text())
+    assert (state["epoch"], state["step"], state["loss"]) == (1, 2, pytest.approx(0.4))
+    lines = (tmp_path / "steps.jsonl").read_text().splitlines()
+    assert len(lines) == 1 and json.loads(lines[0])["loss"] == pytest.approx(0.4)
+
+
+def test_eval_preflight_and_checkpoint_epoch(trained_run: Path, tiny_recording: Path) -> None:
+    import io
+
+    from ledpretext.checkpoint import checkpoint_epoch
+    from ledpretext.evaluate import point_plot, preflight, table_one
+
+    assert checkpoint_epoch(trained_run / "last.safetensors") == 2
+    with pytest.raises(CheckpointError):
+        checkpoint_epoch(trained_run / "metrics.jsonl")
+    ckpt = preflight(EvalConfig(checkpoint=trained_run / "best.safetensors"))
+    assert ckpt.robot.led_names == ("bf", "bb", "tl", "tr")
+    for config, field in [
+        (EvalConfig(checkpoint=trained_run / "best.safetensors", bootstrap=0), "bootstrap"),
+        (EvalConfig(checkpoint=trained_run / "nope.safetensors"), "checkpoint"),
+        (
+            EvalConfig(
+                checkpoint=trained_run / "best.safetensors",
+                recordings=(tiny_recording.with_name("x.mcap"),),
+            ),
+            "recordings",
+        ),  # fmt: skip
+    ]:
+        with pytest.raises(ConfigError) as err:
+            preflight(config)
+        assert err.value.field == field
+    rng = np.random.default_rng(0)
+    table = pd.DataFrame(
+        {"visible": [True] * 40, "E_uv": rng.uniform(0, 50, 40), "E_psi": rng.uniform(0, 90, 40)}
+    )
+    buf = io.BytesIO()
+    point_plot(table_one({"Pretext": [table]}, n_bootstrap=20), buf)
+    assert buf.getvalue().startswith(b"\x89PNG")

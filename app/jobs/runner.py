@@ -227,16 +227,17 @@ class Runner:
             if state == "failed":
                 found = error_line(log_path)
                 error = procs.describe_exit(code) + (f": {found}" if found else "")
+        elif job.pid is None:
+            state, error = "failed", "the server stopped before the job's process started"
         else:  # not our child: only its outputs can tell how it ended
             state = "succeeded" if finished_outputs(job, self.runs_dir) else "failed"
             if state == "failed":
                 found = error_line(log_path)
-                error = (
-                    f"its process ({job.pid}) ended while no server watched it"
-                    if not restarted
-                    else f"its process ({job.pid}) was gone when the server started"
-                ) + (f": {found}" if found else " (killed, or lost in a crash)")
-            note = "finished while no server watched it; exit code unknown, judged from outputs"
+                when = "was gone when the server started" if restarted else "ended"
+                error = f"its process ({job.pid}) {when} with its outputs incomplete" + (
+                    f": {found}" if found else " (killed, or lost in a crash)"
+                )
+            note = "exit code unknown (not this server's child process): judged from outputs"
         if restarted and watched and state == "failed":
             error = f"{error} (seen when the server started)"
         # The footer goes first: whoever sees the final state also finds the log complete.
