@@ -154,7 +154,12 @@ def bench_scrub(server: Server, recording: str, checkpoint: str, n_rows: int, to
 
 
 def bench_browser(
-    server: Server, recording: str, checkpoint: str, seconds: float, shots: Path | None
+    server: Server,
+    recording: str,
+    checkpoint: str,
+    seconds: float,
+    shots: Path | None,
+    shot_row: int | None = None,
 ):
     chromium = shutil.which("chromium")
     try:
@@ -178,10 +183,8 @@ def bench_browser(
         rows = page.evaluate("window.__dash.state.timeline.rows")
         # Warm the map cache for the stretch we play (as a first viewing would).
         server.services.frames.maps_many(checkpoint, recording, rows)
-        for speed, label in (
-            ("10", "10x real time (30 frames/s asked)"),
-            ("0", "as fast as possible"),
-        ):
+        speeds = (("10", "10x real time (30 frames/s asked)"), ("0", "as fast as possible"))
+        for speed, label in speeds if seconds > 0 else ():  # --play-seconds 0: screenshots only
             page.click("#first")
             page.select_option("#speed", speed)
             page.click("#play")
@@ -195,16 +198,19 @@ def bench_browser(
             print(f"browser playback, {label:<34} {frames / elapsed:5.1f} frames/s sustained "
                   f"over {elapsed:.0f} s (target >= 30 with cached maps)")  # fmt: skip
         if shots is not None:
-            screenshots(page, rows, shots)
+            screenshots(page, rows, shots, shot_row)
         browser.close()
 
 
-def screenshots(page, rows: list[int], out: Path) -> None:
-    """The README's pictures of the demo: viewer (hue wheel), errors table, plots."""
+def screenshots(page, rows: list[int], out: Path, shot_row: int | None = None) -> None:
+    """The README's pictures: viewer (hue wheel) at `shot_row` (default: the first in-view row
+    after 40), errors table, plots."""
     out.mkdir(parents=True, exist_ok=True)
     page.click("#overlays input[data-overlay='p']")  # psi view: hue wheel masked by P
     visible = page.evaluate("window.__dash.state.timeline.visible")
     pos = next((i for i in range(len(visible)) if visible[i] and i > 40), 0)
+    if shot_row is not None and shot_row in rows:
+        pos = rows.index(shot_row)
     page.eval_on_selector(
         "#scrubber", f"el => {{ el.value = {pos}; el.dispatchEvent(new Event('input')); }}"
     )
@@ -234,6 +240,7 @@ def main() -> None:
     parser.add_argument("--scrub", type=int, default=10_000)
     parser.add_argument("--play-seconds", type=float, default=10.0)
     parser.add_argument("--screenshots", type=Path, default=None)
+    parser.add_argument("--shot-row", type=int, default=None, help="index row of the viewer shot")
     parser.add_argument(
         "--scene", action="store_true", help="run the 3D scene too (software WebGL when headless)"
     )
@@ -264,7 +271,9 @@ def main() -> None:
             print(f"load average before: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
             rows = sorted(rng.choice(n_rows, size=min(args.latency_frames, n_rows), replace=False))
             bench_latency(server, recording, checkpoint, [int(r) for r in rows])
-            bench_browser(server, recording, checkpoint, args.play_seconds, args.screenshots)
+            bench_browser(
+                server, recording, checkpoint, args.play_seconds, args.screenshots, args.shot_row
+            )
             bench_scrub(server, recording, checkpoint, n_rows, args.scrub)
             print(f"load average after: {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
 
