@@ -588,9 +588,14 @@ def test_a_job_killed_by_pid_is_failed_with_its_log_after_an_app_restart(
         with client_for(workspace) as client:  # restart: reconciliation at start-up
             after = job(client, launched["id"])
             assert after["state"] == "failed"
-            assert "killed by SIGKILL" in after["error"] and "server started" in after["error"]
+            assert "server started" in after["error"]
+            # The exit status is readable only while the zombie is uncollected: subprocess's own
+            # clean-up of dropped Popen objects may reap it first (timing-dependent), and then
+            # the outputs decide. Either way the job is failed and says why.
+            assert "killed by SIGKILL" in after["error"] or "outputs incomplete" in after["error"]
             log = client.get(f"/api/jobs/{launched['id']}/log").json()["lines"]
-            assert log[0].startswith("$ ") and "SIGKILL" in log[-1]  # the log is kept
+            assert log[0].startswith("$ ")  # the log is kept, with the settling footer
+            assert log[-1].startswith(f"[job {launched['id']} failed")
             listed = {j["id"]: j["state"] for j in client.get("/api/jobs").json()}
             assert listed[launched["id"]] == "failed"  # nothing stays "running"
 
