@@ -125,8 +125,10 @@ def compare_plot(
 ) -> Response:
     """The paper's point plot of Table I: median errors with their 95% CIs, one row per model."""
     table, _ = _grouped(services, eval, bootstrap)
+    # Rows by number and loss only: the table beside the plot says what tells them apart.
+    names = [f"{k + 1}. {str(m).split(' (')[0]}" for k, m in enumerate(table["model"])]
     buf = io.BytesIO()
-    point_plot(table, buf)
+    point_plot(table.assign(model=names), buf)
     return Response(buf.getvalue(), media_type="image/png", headers={"Cache-Control": "no-cache"})
 
 

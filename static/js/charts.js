@@ -15,12 +15,10 @@ function ticks(lo, hi, count = 4) {
   return Array.from({ length: count + 1 }, (_, i) => lo + i * step);
 }
 
-function label(value) {
-  const a = Math.abs(value);
-  if (a >= 100) return value.toFixed(0);
-  if (a >= 10) return value.toFixed(1);
-  if (a >= 1) return value.toFixed(2);
-  return value.toPrecision(2);
+// A tick label with as many decimals as the tick spacing needs (0.162, 0.164: not 0.16, 0.16).
+function label(value, step) {
+  const decimals = Math.min(6, Math.max(0, 1 - Math.floor(Math.log10(Math.abs(step) || 1))));
+  return value.toFixed(decimals);
 }
 
 // series: [{name, colour, points: [[x, y], ...], axis: "left" | "right", dots, width}]
@@ -59,18 +57,20 @@ export function lineChart(canvas, series, { xLabel = "", xMin = 0, xMax = null, 
   ctx.strokeStyle = GRID;
   ctx.fillStyle = AXIS;
   ctx.lineWidth = 1;
+  const step = (range, count = 4) => (range[1] - range[0]) / count;
   for (const t of ticks(...ranges.left)) {
     const y = py(t, "left");
     ctx.beginPath(); ctx.moveTo(left, y); ctx.lineTo(left + w, y); ctx.stroke();
-    ctx.textAlign = "right"; ctx.fillText(label(t), left - 6, y + 4);
+    ctx.textAlign = "right"; ctx.fillText(label(t, step(ranges.left)), left - 6, y + 4);
   }
   if (ranges.right) {
     for (const t of ticks(...ranges.right)) {
-      ctx.textAlign = "left"; ctx.fillText(label(t), left + w + 6, py(t, "right") + 4);
+      ctx.textAlign = "left"; ctx.fillText(label(t, step(ranges.right)), left + w + 6, py(t, "right") + 4);
     }
   }
-  for (const t of ticks(x0, x1, Math.min(6, Math.max(1, Math.ceil(x1 - x0))))) {
-    ctx.textAlign = "center"; ctx.fillText(label(t), px(t), top + h + 15);
+  const xCount = Math.min(6, Math.max(1, Math.ceil(x1 - x0)));
+  for (const t of ticks(x0, x1, xCount)) {
+    ctx.textAlign = "center"; ctx.fillText(label(t, step([x0, x1], xCount)), px(t), top + h + 15);
   }
   ctx.textAlign = "right"; ctx.fillText(xLabel, left + w, top + h + 25 > cssH ? cssH - 2 : top + h + 25);
 

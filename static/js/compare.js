@@ -121,16 +121,16 @@ async function refreshTable() {
   }
   if (seq !== tableSeq) return;
   tableBody.innerHTML = "";
-  for (const r of table.rows) {
+  table.rows.forEach((r, k) => {
     const tr = document.createElement("tr");
     tr.dataset.model = r.model;
-    tr.innerHTML = `<td>${r.model}</td><td class="num">${r.replicas}</td>
+    tr.innerHTML = `<td class="num">${k + 1}</td><td>${r.model}</td><td class="num">${r.replicas}</td>
       <td class="num" data-col="E_uv">${fmt(r.E_uv)}</td><td>[${fmt(r.E_uv_lo)}, ${fmt(r.E_uv_hi)}]</td>
       <td class="num" data-col="E_psi">${fmt(r.E_psi)}</td><td>[${fmt(r.E_psi_lo)}, ${fmt(r.E_psi_hi)}]</td>
       <td class="mono">${r.E_uv_replicas}; ${r.E_psi_replicas}</td><td class="num">${r.n_visible}</td>
       <td class="mono small">${r.members.join("<br>")}</td>`;
     tableBody.append(tr);
-  }
+  });
   document.getElementById("cmp-table").dataset.evals = ids.join(",");
   tableNote.textContent = `${ids.length} evaluation${ids.length > 1 ? "s" : ""} in ${table.rows.length} row${table.rows.length > 1 ? "s" : ""}.`;
   plot.hidden = false;

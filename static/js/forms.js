@@ -51,7 +51,8 @@ function inputFor(field, options, id) {
       return list;
     }
     case "numbers":
-      return el("input", { type: "text", id, value: value == null ? "" : value.map((v) => +Number(v).toFixed(4)).join(", "), placeholder: field.nullable ? "none" : `${field.count} numbers` });
+      // Exact values: a rounded default sent back would be a different config.
+      return el("input", { type: "text", id, value: value == null ? "" : value.map(String).join(", "), placeholder: field.nullable ? "none" : `${field.count} numbers` });
     default:
       return el("input", { type: "text", id, value: value ?? "", placeholder: field.nullable ? "none" : "" });
   }
