@@ -1,0 +1,216 @@
+"""Jobs in a real headless Chromium (Debian's `chromium`, driven by Playwright): fill the Train
+form, see a bad value refused next to its field, launch a one-epoch training on the site's small
+synthetic recording, watch its progress reach 100% and its checkpoint appear, evaluate it and see
+its metrics in the comparison table. Screenshots go to test-artifacts/jobs-*.png.
+
+The tests run in order on one page and one server (as test_browser.py); every wait is for a state
+the page shows, with a generous timeout, never a fixed delay.
+"""
+
+from __future__ import annotations
+
+import shutil
+import socket
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+from test_app_site import Site, dashboard_site
+from test_jobs import Workspace, make_workspace
+
+sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+CHROMIUM = shutil.which("chromium")
+pytestmark = pytest.mark.skipif(
+    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install -y chromium)"
+)
+ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
+TIMEOUT_MS = 30_000
+JOB_MS = 900_000  # a job starts a Python with torch on a machine that may be busy
+RUN = "browser-run"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture(scope="module")
+def workspace(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
+    site: Site = dashboard_site(tmp_path_factory)
+    ws = make_workspace(site, tmp_path_factory.mktemp("browser_jobs"))
+    shutil.copytree(site.runs / "tiny" / "eval", ws.runs / "tiny" / "eval")  # a run to compare
+    return ws
+
+
+@pytest.fixture(scope="module")
+def server(workspace: Workspace) -> Iterator[tuple[str, object]]:
+    import uvicorn
+
+    from app.main import create_app
+    from app.settings import Settings
+
+    port = free_port()
+    settings = Settings(
+        data_dir=workspace.data,
+        runs_dir=workspace.runs,
+        port=port,
+        viser_port=None,
+        cache_dir=workspace.runs.parent / "cache",
+    )
+    app = create_app(settings)
+    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
+    srv = uvicorn.Server(config)
+    thread = threading.Thread(target=srv.run, daemon=True)
+    thread.start()
+    deadline = time.time() + 60
+    while not srv.started and time.time() < deadline:
+        time.sleep(0.05)
+    assert srv.started, "the dashboard did not start"
+    services = app.state.services
+    yield f"http://127.0.0.1:{port}/", services
+    for job in services.jobs.list():  # a failed test must not leave a training behind
+        if job.state in ("queued", "running"):
+            services.jobs.cancel(job.id)
+    srv.should_exit = True
+    thread.join(10)
+
+
+@pytest.fixture(scope="module")
+def page(server) -> Iterator[object]:
+    url, _ = server
+    ARTIFACTS.mkdir(exist_ok=True)
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(
+            executable_path=CHROMIUM,
+            args=["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"],
+        )
+        page = browser.new_page(viewport={"width": 1600, "height": 1000})
+        page.set_default_timeout(TIMEOUT_MS)
+        errors: list[str] = []
+        page.on("pageerror", lambda e: errors.append(str(e)))
+        page.goto(url)
+        page.wait_for_selector("body[data-ready='1']")
+        page.wait_for_selector("#train-form[data-ready='1']", state="attached")
+        page.errors = errors  # type: ignore[attr-defined]
+        yield page
+        browser.close()
+
+
+def field(name: str) -> str:
+    """The input of a Train form field."""
+    return f"#train-form .field[data-field='{name}'] :is(input, select)"
+
+
+def fill_train_form(page, epochs: str) -> None:
+    page.fill("#train-name", RUN)
+    page.check("#train-form .field[data-field='data.recordings'] input[value='tiny.mcap']")
+    for name, value in [
+        ("data.split.block_s", "10"),
+        ("data.split.val_share", "0.2"),
+        ("data.split.test_share", "0.2"),
+        ("data.split.guard_s", "1"),
+        ("optim.epochs", epochs),
+        ("optim.batch_size", "16"),
+        ("optim.lr", "0.003"),
+        ("optim.warmup_epochs", "0.2"),
+        ("threads", "1"),
+    ]:
+        page.fill(field(name), value)
+    page.select_option(field("model.builder"), "cpu_128x72")
+    page.select_option(field("loss.kind"), "pretext")
+    page.select_option(field("loss.clamp"), "relu")
+
+
+def test_the_train_form_refuses_a_bad_value_next_to_its_field(page, server) -> None:
+    _, services = server
+    page.click(".tabs button[data-tab='train']")
+    # The form is the TrainConfig: every section and the fields the issue names are there.
+    for name in ("data.recordings", "data.split.val_share", "model.builder", "loss.kind",
+                 "loss.clamp", "optim.epochs", "optim.lr", "seed", "augment.hflip_p"):  # fmt: skip
+        assert page.is_visible(f"#train-form .field[data-field='{name}']"), name
+    fill_train_form(page, epochs="-1")
+    page.click("#train-form [data-role='launch']")
+    page.wait_for_selector("#train-form[data-result='refused']")
+    error = page.inner_text("#train-form .field[data-field='optim.epochs'] .field-error")
+    assert "must be >= 1, got -1" in error
+    assert page.get_attribute("#train-form", "data-error-field") == "optim.epochs"
+    assert services.jobs.list() == []  # refused before a job existed
+    page.locator("#train-form .field[data-field='optim.epochs']").scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "jobs-train-form.png"))
+
+
+def test_a_one_epoch_job_runs_to_100_percent_and_its_checkpoint_appears(page, server) -> None:
+    page.fill(field("optim.epochs"), "1")
+    page.click("#train-form [data-role='launch']")
+    page.wait_for_selector("#tab-jobs.active")
+    page.wait_for_selector("#job-detail[data-stream='open']")
+    page.wait_for_function(
+        "Number(document.getElementById('job-detail').dataset.fraction) > 0", timeout=JOB_MS
+    )
+    page.wait_for_function(
+        "(d => d.dataset.state === 'succeeded' && d.dataset.fraction === '1')"
+        "(document.getElementById('job-detail'))",
+        timeout=JOB_MS,
+    )
+    assert page.inner_text("#job-percent") == "100%"
+    best = f"{RUN}/best.safetensors"
+    page.wait_for_selector(f"#job-outputs .chip[data-checkpoint='{best}']")
+    page.wait_for_selector(
+        f"#job-outputs .chip[data-checkpoint='{RUN}/checkpoints/epoch_001.safetensors']"
+    )
+    # The viewer's checkpoint picker lists it too (the lists refresh when a job ends).
+    page.wait_for_function(
+        f"[...document.getElementById('checkpoint').options].some(o => o.value === '{best}')"
+    )
+    page.wait_for_function(
+        "document.getElementById('job-log').textContent.includes('epoch 1: train_loss')"
+    )
+    page.wait_for_function("Number(document.getElementById('curve-loss').dataset.points) > 0")
+    assert page.inner_text("#job-facts dd[data-fact='epoch']") == "1 / 1"
+    assert page.inner_text("#jobs-table tr[data-state='succeeded'] td:nth-child(3)") == RUN
+    page.screenshot(path=str(ARTIFACTS / "jobs-progress.png"))
+
+
+def test_evaluate_the_checkpoint_and_see_its_metrics_in_the_comparison_table(page, server) -> None:
+    _, services = server
+    page.click("#job-evaluate")
+    page.wait_for_selector("#tab-train.active")
+    checkpoint = "#eval-form .field[data-field='checkpoint'] select"
+    assert page.input_value(checkpoint) == f"{RUN}/best.safetensors"
+    page.fill("#eval-form .field[data-field='bootstrap'] input", "200")
+    page.click("#eval-form [data-role='launch']")
+    page.wait_for_selector("#tab-jobs.active")
+    page.wait_for_function(
+        "document.getElementById('job-detail').dataset.state === 'succeeded'", timeout=JOB_MS
+    )
+    page.wait_for_selector("#job-outputs [data-role='summary']")
+    job = next(j for j in services.jobs.list() if j.kind == "eval")
+    eval_id = job.outputs["eval"]
+    summary = job.outputs["summary"]
+    assert eval_id == f"{RUN}/eval/best-test"
+
+    page.click("#job-outputs button:has-text('compare')")
+    page.wait_for_selector("#tab-compare.active")
+    page.wait_for_function(
+        f"(document.getElementById('cmp-table').dataset.evals || '').split(',').includes('{eval_id}')"
+    )
+    row = page.locator("#cmp-table tbody tr", has_text=eval_id)
+    assert row.locator("td[data-col='E_uv']").inner_text() == f"{summary['E_uv_median']:.1f}"
+    assert row.locator("td[data-col='E_psi']").inner_text() == f"{summary['E_psi_median']:.1f}"
+    assert page.locator("#cmp-table tbody tr").count() == 2  # with the site's run beside it
+    page.wait_for_function(
+        "(i => !i.hidden && i.complete && i.naturalWidth > 0)(document.getElementById('cmp-plot'))"
+    )
+    # Two checkpoints on one frame: both frames and the P difference load, and the ranking fills.
+    for image in ("cmp-img-a", "cmp-img-b", "cmp-img-diff", "evo-img"):
+        page.wait_for_function(
+            f"(i => i.complete && i.naturalWidth > 0)(document.getElementById('{image}'))"
+        )
+    page.wait_for_function(
+        "document.getElementById('cmp-ranking-note').textContent.includes('visible frames')"
+    )
+    assert page.errors == []  # type: ignore[attr-defined]
+    page.screenshot(path=str(ARTIFACTS / "jobs-compare.png"), full_page=True)
