@@ -145,22 +145,32 @@ function fitting(recordingId) {
   return state.checkpoints.filter((c) => JSON.stringify(c.led_names) === leds);
 }
 
+// A and B: what the user picked, else (until they pick) the best checkpoints of the two first
+// runs, evaluated ones first, so that the ranking below has evaluations to compare.
+function defaultPair(fits) {
+  const rank = (c) => (c.name === "best.safetensors" ? 0 : 2) + (c.evals.length ? 0 : 1);
+  const sorted = [...fits].sort((x, y) => rank(x) - rank(y));
+  const a = sorted[0];
+  const b = sorted.find((c) => c.run !== a?.run) || sorted.find((c) => c.id !== a?.id) || a;
+  return [a?.id ?? "", b?.id ?? ""];
+}
+
+// Fill the pickers; returns whether A or B changed.
 function fillPair() {
+  const before = { a: pick.a.value, b: pick.b.value };
   const keep = { recording: pick.recording.value, a: pick.a.value, b: pick.b.value };
   pick.recording.innerHTML = "";
   for (const r of state.recordings) pick.recording.append(option(r.id, r.id));
   if (state.recordings.some((r) => r.id === keep.recording)) pick.recording.value = keep.recording;
   const fits = fitting(pick.recording.value);
-  for (const [key, select] of [["a", pick.a], ["b", pick.b]]) {
+  const [autoA, autoB] = defaultPair(fits);
+  for (const [key, select, auto] of [["a", pick.a, autoA], ["b", pick.b, autoB]]) {
     select.innerHTML = "";
     for (const c of fits) select.append(option(c.id, `${c.id} · epoch ${c.epoch}`));
-    if (fits.some((c) => c.id === keep[key])) select.value = keep[key];
+    const mine = select.dataset.user && fits.some((c) => c.id === keep[key]);
+    select.value = mine ? keep[key] : auto;
   }
-  if (!keep.a && !keep.b && fits.length > 1) {
-    const bests = fits.filter((c) => c.name === "best.safetensors");
-    pick.a.value = (bests[0] || fits[0]).id;
-    pick.b.value = (bests[1] || fits.find((c) => c.id !== pick.a.value)).id;
-  }
+  return pick.a.value !== before.a || pick.b.value !== before.b;
 }
 
 function showPair() {
@@ -268,10 +278,12 @@ function showEpoch() {
 
 // --- wiring ---
 
+// Returns whether the pair of checkpoints changed.
 function refreshAll() {
   fillEvals();
-  fillPair();
+  const changed = fillPair();
   fillRuns();
+  return changed;
 }
 
 pick.recording.addEventListener("change", () => {
@@ -279,7 +291,8 @@ pick.recording.addEventListener("change", () => {
   showPair();
   refreshRanking();
 });
-for (const select of [pick.a, pick.b, pick.by]) select.addEventListener("change", () => { showPair(); refreshRanking(); });
+for (const select of [pick.a, pick.b]) select.addEventListener("change", () => { select.dataset.user = "1"; showPair(); refreshRanking(); });
+pick.by.addEventListener("change", refreshRanking);
 pick.row.addEventListener("change", () => { pick.row.dataset.touched = "1"; showPair(); });
 document.getElementById("cmp-prev").addEventListener("click", () => { pick.row.value = String(Math.max(0, Number(pick.row.value) - 1)); pick.row.dataset.touched = "1"; showPair(); });
 document.getElementById("cmp-next").addEventListener("click", () => { pick.row.value = String(Number(pick.row.value) + 1); pick.row.dataset.touched = "1"; showPair(); });
@@ -290,18 +303,23 @@ evo.slider.addEventListener("input", showEpoch);
 let opened = false;
 on("tab", (name) => {
   if (name !== "compare") return;
-  refreshAll();
+  const changed = refreshAll();
   refreshTable();
-  if (!opened) {
-    opened = true;
+  if (!opened || changed) {
     showPair();
     refreshRanking();
-    loadEvolution().catch(() => {});
   }
+  if (!opened) loadEvolution().catch(() => {});
+  opened = true;
 });
 on("catalog", () => {
-  refreshAll();
-  if (opened) refreshTable();
+  const changed = refreshAll();
+  if (!opened) return;
+  refreshTable();
+  if (changed) {
+    showPair();
+    refreshRanking();
+  }
 });
 on("compare-eval", (id) => {
   if (id) chosen.add(id);
