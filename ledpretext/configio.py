@@ -4,9 +4,11 @@ from __future__ import annotations
 
 import ast
 import dataclasses
+import functools
 import inspect
 import io
 import textwrap
+import threading
 import tokenize
 import types
 import typing
@@ -109,12 +111,23 @@ def _convert(tp: Any, value: Any, field: str) -> Any:
     return value
 
 
+_PARSE_LOCK = threading.Lock()
+
+
 def field_docs(cls: type) -> dict[str, str]:
     """Each field's comment in `cls`'s source: the one on its line(s), else the block above it.
 
     The config dataclasses document every default in a comment (not a docstring), as nanoGPT's
     config does; a generated form (the dashboard's Train form) shows these as its help texts.
     """
+    # CPython 3.11's parser is not safe to run from two threads at once ("AST constructor
+    # recursion depth mismatch"): a server answering two form requests together would hit it.
+    with _PARSE_LOCK:
+        return dict(_field_docs(cls))
+
+
+@functools.lru_cache(maxsize=64)
+def _field_docs(cls: type) -> dict[str, str]:
     try:
         lines, _ = inspect.getsourcelines(cls)
     except (OSError, TypeError):

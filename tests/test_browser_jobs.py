@@ -93,7 +93,8 @@ def page(server) -> Iterator[object]:
         page.on("pageerror", lambda e: errors.append(str(e)))
         page.goto(url)
         page.wait_for_selector("body[data-ready='1']")
-        page.wait_for_selector("#train-form[data-ready='1']", state="attached")
+        for form in ("train-form", "eval-form"):  # both built from the server's schemas
+            page.wait_for_selector(f"#{form}[data-ready='1']", state="attached")
         page.errors = errors  # type: ignore[attr-defined]
         yield page
         browser.close()
@@ -176,6 +177,7 @@ def test_a_one_epoch_job_runs_to_100_percent_and_its_checkpoint_appears(page, se
 
 def test_evaluate_the_checkpoint_and_see_its_metrics_in_the_comparison_table(page, server) -> None:
     _, services = server
+    assert page.errors == []  # type: ignore[attr-defined]
     page.click("#job-evaluate")
     page.wait_for_selector("#tab-train.active")
     checkpoint = "#eval-form .field[data-field='checkpoint'] select"
@@ -184,10 +186,13 @@ def test_evaluate_the_checkpoint_and_see_its_metrics_in_the_comparison_table(pag
     page.click("#eval-form [data-role='launch']")
     page.wait_for_selector("#tab-jobs.active")
     page.wait_for_function(
-        "document.getElementById('job-detail').dataset.state === 'succeeded'", timeout=JOB_MS
+        "(d => d.dataset.kind === 'eval' && d.dataset.state === 'succeeded')"
+        "(document.getElementById('job-detail'))",
+        timeout=JOB_MS,
     )
     page.wait_for_selector("#job-outputs [data-role='summary']")
     job = next(j for j in services.jobs.list() if j.kind == "eval")
+    assert job.state == "succeeded", job.error
     eval_id = job.outputs["eval"]
     summary = job.outputs["summary"]
     assert eval_id == f"{RUN}/eval/best-test"

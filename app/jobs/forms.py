@@ -11,6 +11,7 @@ and the library's own preflight checks run; every refusal is a ConfigError namin
 from __future__ import annotations
 
 import dataclasses
+import functools
 import re
 import time
 import types
@@ -142,10 +143,12 @@ def _widget(path: str, tp: Any) -> tuple[str, tuple[Any, ...] | None, bool, int 
     return "text", None, nullable, None
 
 
+@functools.cache
 def train_form() -> list[FormField]:
     return form_fields(TrainConfig)
 
 
+@functools.cache
 def eval_form() -> list[FormField]:
     return form_fields(EvalConfig)
 

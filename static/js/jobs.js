@@ -135,6 +135,7 @@ function mergeEpochs(rows, news) {
 function renderJob(job) {
   live.job = job;
   detail.dataset.state = job.state;
+  detail.dataset.kind = job.kind;
   document.getElementById("job-title").textContent = `${job.kind === "train" ? "Training" : "Evaluation"} ${job.name}`;
   const stateEl = document.getElementById("job-state");
   stateEl.textContent = job.cancel_requested && job.state === "running" ? "cancelling" : job.state;
