@@ -79,6 +79,13 @@ class OptimConfig:
     warmup_epochs: float = 1.0  # linear warm-up from 0, then cosine decay to `min_lr_ratio * lr`
     min_lr_ratio: float = 0.05  # where the cosine decay ends, as a share of lr
     grad_clip: float = 1.0  # max global gradient norm; 0 disables
+    # Pretext only (docs/method.md, "Restart at chance"): a run whose validation loss is still at
+    # chance, above `chance_ratio` x ln 2 / n, after `restart_epochs` epochs starts again from
+    # fresh weights (seed + 1000 x attempt), at most `restarts` times. 0 restart_epochs = never;
+    # runs of restart_epochs epochs or fewer never restart.
+    restart_epochs: int = 2
+    restarts: int = 2
+    chance_ratio: float = 0.95
 
 
 def recipe_model() -> ModelConfig:
@@ -136,6 +143,13 @@ class TrainConfig:
             raise ConfigError(f"must be > 0, got {o.lr}", field="optim.lr")
         if o.warmup_epochs < 0:
             raise ConfigError(f"must be >= 0, got {o.warmup_epochs}", field="optim.warmup_epochs")
+        for name in ("restart_epochs", "restarts"):
+            if getattr(o, name) < 0:
+                raise ConfigError(f"must be >= 0, got {getattr(o, name)}", field=f"optim.{name}")
+        if not 0 < o.chance_ratio <= 1:
+            raise ConfigError(
+                f"must be in (0, 1], got {o.chance_ratio}", field="optim.chance_ratio"
+            )
         for name in ("heading_start_epochs", "heading_ramp_epochs", "led_aux", "led_mil"):
             if getattr(self.loss, name) < 0:
                 raise ConfigError(
@@ -334,7 +348,6 @@ def train_epoch(
 def train(config: TrainConfig) -> Path:
     """Train and return the path of the best checkpoint (by validation loss)."""
     config.validate()
-    torch.manual_seed(config.seed)
     if config.threads:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
@@ -348,7 +361,8 @@ def train(config: TrainConfig) -> Path:
     if config.model.n_leds != len(robot.leds):
         # The LED count is the recording's: a config built for another layout is corrected, noted.
         config.model.n_leds = len(robot.leds)
-    model = build_model(config.model).to(device, memory_format=torch.channels_last)
+    attempt = _resumed_attempt(config, run_dir)
+    model, optimizer, generator = _fresh(config, attempt, device)
     train_set = load_frames(
         recordings, config.data, "train", model.input_size, progress=config.progress
     )
@@ -360,11 +374,8 @@ def train(config: TrainConfig) -> Path:
     )
     azimuths = torch.as_tensor(robot.led_azimuths, dtype=torch.float32, device=device)
     mirror = _mirror_or_none(robot, config.augment)
-    optimizer = torch.optim.AdamW(
-        model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
-    )
-    generator = torch.Generator().manual_seed(config.seed)
     start_epoch, best = _maybe_resume(config, run_dir, model, optimizer, generator)
+    _save_attempt(run_dir, attempt)
     _write_json(run_dir / "config.json", to_dict(config))
     progress.phase(
         "training",
@@ -374,7 +385,8 @@ def train(config: TrainConfig) -> Path:
         train_started=time.time(),
     )
 
-    for epoch in range(start_epoch, config.optim.epochs):
+    epoch = start_epoch
+    while epoch < config.optim.epochs:
         started = time.perf_counter()
         stats = train_epoch(
             model,
@@ -393,6 +405,7 @@ def train(config: TrainConfig) -> Path:
         stats |= validate(model, val_set, config, azimuths, device) if len(val_set) else {}
         stats |= {
             "epoch": epoch + 1,
+            "attempt": attempt,
             "seconds": time.perf_counter() - started,
             "n_train": len(train_set),
             "n_val": len(val_set),
@@ -401,9 +414,80 @@ def train(config: TrainConfig) -> Path:
         improved = selection < best
         best = min(best, selection)
         _log_epoch(run_dir, stats)
-        _save(run_dir, model, config, robot, epoch + 1, stats, optimizer, generator, best, improved)
+        epoch += 1
+        if attempt < config.optim.restarts and at_chance(config, stats, len(robot.leds)):
+            attempt += 1
+            chance = math.log(2) / len(robot.leds)
+            seed = attempt_seed(config.seed, attempt)
+            tqdm.write(
+                f"epoch {epoch}: validation loss {stats['val_loss']:.4f} is still at chance "
+                f"(ln 2 / n = {chance:.4f}): starting again from fresh weights, attempt "
+                f"{attempt + 1} (seed {seed})"
+            )
+            _clear_attempt(run_dir)
+            model, optimizer, generator = _fresh(config, attempt, device)
+            epoch, best = 0, math.inf
+            _save_attempt(run_dir, attempt)
+            progress.phase("training", epoch=1, step=0, attempt=attempt)
+            continue
+        _save(run_dir, model, config, robot, epoch, stats, optimizer, generator, best, improved)
     progress.phase("done", epoch=config.optim.epochs)
     return run_dir / "best.safetensors"
+
+
+def attempt_seed(seed: int, attempt: int) -> int:
+    """The seed of a restart: far from the replica seeds 0, 1, 2, ... so attempts never share one."""
+    return seed + 1000 * attempt
+
+
+def at_chance(config: TrainConfig, stats: dict[str, Any], n_leds: int) -> bool:
+    """Whether a pretext run is still at the loss of an uninformed model after `restart_epochs`.
+
+    An LED map that knows nothing predicts 1/2 wherever P_n points, so with W normalized over
+    the LEDs the paper's loss is ln 2 / n. The runs that learned left it within two epochs (val
+    loss 0.72-0.74 x chance); one that had not by then never did in ten (docs/method.md).
+    """
+    o = config.optim
+    if config.loss.kind != "pretext" or not 0 < o.restart_epochs < o.epochs:
+        return False  # a run no longer than restart_epochs has nothing left to restart into
+    if "val_loss" not in stats:
+        return False
+    if stats["epoch"] != o.restart_epochs:
+        return False
+    return stats["val_loss"] > o.chance_ratio * math.log(2) / n_leds
+
+
+def _fresh(
+    config: TrainConfig, attempt: int, device: torch.device
+) -> tuple[LedFCN, torch.optim.Optimizer, torch.Generator]:
+    """New weights, optimizer and batch/augmentation generator for one attempt."""
+    seed = attempt_seed(config.seed, attempt)
+    torch.manual_seed(seed)
+    model = build_model(config.model).to(device, memory_format=torch.channels_last)
+    optimizer = torch.optim.AdamW(
+        model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
+    )
+    return model, optimizer, torch.Generator().manual_seed(seed)
+
+
+def _resumed_attempt(config: TrainConfig, run_dir: Path) -> int:
+    """The attempt a resumed run was in (attempt.json; a restart deletes the older weights)."""
+    path = run_dir / "attempt.json"
+    if not config.resume or not path.exists():
+        return 0
+    return int(json.loads(path.read_text())["attempt"])
+
+
+def _save_attempt(run_dir: Path, attempt: int) -> None:
+    _write_json(run_dir / "attempt.json", {"attempt": attempt})
+
+
+def _clear_attempt(run_dir: Path) -> None:
+    """A restarted attempt leaves no checkpoint behind: best, last and the epoch files are its."""
+    for path in [*run_dir.glob("checkpoints/epoch_*.safetensors"), run_dir / "best.safetensors"]:
+        path.unlink(missing_ok=True)
+    for name in ("last.safetensors", "last.optim.pt"):
+        (run_dir / name).unlink(missing_ok=True)
 
 
 def check_data(config: TrainConfig, recordings: Sequence[Recording]) -> RobotDescription:

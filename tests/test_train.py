@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from pathlib import Path
 
 import numpy as np
@@ -18,7 +19,14 @@ from ledpretext.evaluate import EvalConfig, evaluate, load_model
 from ledpretext.model import ModelConfig, build_model
 from ledpretext.robots import robomaster_s1
 from ledpretext.synth import SynthConfig, generate
-from ledpretext.train import LossConfig, OptimConfig, TrainConfig, learning_rate, train
+from ledpretext.train import (
+    LossConfig,
+    OptimConfig,
+    TrainConfig,
+    at_chance,
+    learning_rate,
+    train,
+)
 
 
 @pytest.fixture(scope="module")
@@ -113,6 +121,41 @@ def test_resume_continues_from_the_last_epoch(tiny_recording: Path, tmp_path: Pa
     config.resume = True
     train(config)
     assert [m["epoch"] for m in read_metrics(tmp_path / "run")] == [1, 2]
+
+
+def test_a_run_still_at_chance_restarts_from_fresh_weights(
+    tiny_recording: Path, tmp_path: Path
+) -> None:
+    config = tiny_config(tiny_recording, tmp_path / "run")
+    # Every loss counts as chance here: the run restarts once after its first epoch, then goes on.
+    config.optim = OptimConfig(
+        epochs=2, batch_size=16, lr=3e-3, restart_epochs=1, restarts=1, chance_ratio=0.01
+    )
+    train(config)
+    rows = read_metrics(tmp_path / "run")
+    assert [(m["attempt"], m["epoch"]) for m in rows] == [(0, 1), (1, 1), (1, 2)]
+    assert rows[0]["train_loss"] != rows[1]["train_loss"]  # other weights, other batches
+    assert json.loads((tmp_path / "run" / "attempt.json").read_text()) == {"attempt": 1}
+    saved = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
+    assert saved == ["epoch_001.safetensors", "epoch_002.safetensors"]
+    assert load_checkpoint(tmp_path / "run" / "last.safetensors").epoch == 2
+    # Resuming the finished run keeps its attempt and trains nothing more.
+    config.resume = True
+    train(config)
+    assert len(read_metrics(tmp_path / "run")) == 3
+
+
+def test_the_chance_test_reads_the_paper_loss_at_the_restart_epoch() -> None:
+    config = TrainConfig(optim=OptimConfig(epochs=10, restart_epochs=2, chance_ratio=0.95))
+    chance = math.log(2) / 4
+    assert at_chance(config, {"epoch": 2, "val_loss": chance}, 4)
+    assert not at_chance(config, {"epoch": 2, "val_loss": 0.9 * chance}, 4)  # it left chance
+    assert not at_chance(config, {"epoch": 1, "val_loss": chance}, 4)  # too early to tell
+    assert not at_chance(config, {"epoch": 2}, 4)  # no validation split: nothing to judge by
+    config.optim.epochs = 2  # nothing left to restart into
+    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4)
+    config.optim.epochs, config.loss.kind = 10, "upperbound"  # ln 2 / n is the pretext's chance
+    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4)
 
 
 def test_upperbound_trains_on_pose_labels(tiny_recording: Path, tmp_path: Path) -> None:
