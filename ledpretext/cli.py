@@ -21,12 +21,18 @@ def synth(
     out: Annotated[Path, tyro.conf.Positional],
     config: Annotated[SynthConfig, tyro.conf.OmitArgPrefixes],
 ) -> None:
-    """Generate a synthetic two-robot recording (MCAP) with the paper's LED layout."""
-    from ledpretext.synth import generate
+    """Generate a synthetic two-robot recording (MCAP) with the paper's LED layout.
+
+    The renderer's truth per frame (and what any injected fault changed) goes beside it as
+    <stem>.truth.parquet.
+    """
+    from ledpretext.synth import generate, truth_path
 
     truth = generate(config, out)
+    truth.to_parquet(truth_path(out), index=False)
     visible = float(truth["visible"].mean()) if len(truth) else 0.0
     print(f"wrote {out}: {len(truth)} frame rows, {visible:.1%} with the peer visible")
+    print(f"wrote {truth_path(out)}: the truth per frame row")
 
 
 def info(recording: Annotated[Path, tyro.conf.Positional], rebuild_index: bool = False) -> None:

@@ -4,18 +4,21 @@
 and returns the renderer's own truth per frame. See docs/synthetic-data.md.
 """
 
+from ledpretext.synth.faults import FaultConfig
 from ledpretext.synth.generate import (
     SynthConfig,
     generate,
     geometric_truth,
     prepare,
     render_frame,
+    truth_path,
 )
 from ledpretext.synth.preview import contact_sheet
 from ledpretext.synth.render import Frame, Lighting, Renderer, RobotInView, RobotState, base_pose
 from ledpretext.synth.scene import Scene, build_scene
 
 __all__ = [
+    "FaultConfig",
     "Frame",
     "Lighting",
     "Renderer",
@@ -30,4 +33,5 @@ __all__ = [
     "geometric_truth",
     "prepare",
     "render_frame",
+    "truth_path",
 ]

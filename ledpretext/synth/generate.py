@@ -5,7 +5,7 @@ from __future__ import annotations
 import heapq
 import json
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Literal
 
@@ -16,7 +16,8 @@ from tqdm import tqdm
 from ledpretext import geometry
 from ledpretext.errors import ConfigError
 from ledpretext.robots import ROBOMASTER_CAMERA, CameraIntrinsics, RobotDescription, robomaster_s1
-from ledpretext.synth import policy
+from ledpretext.synth import faults, policy
+from ledpretext.synth.faults import FaultConfig
 from ledpretext.synth.render import Lighting, Renderer, RobotState
 from ledpretext.synth.scene import FLOOR_STYLES, Scene, build_scene
 
@@ -36,6 +37,9 @@ class SynthConfig:
     fps: float = 3.0  # frame rate of each robot's camera [Hz]
     mocap_hz: float = 50.0  # motion-capture rate, also the simulation step [Hz]
     led_period_s: float = 5.0  # each robot re-randomizes its LEDs this often [s]
+    # Each LED change moves by up to +-this [s]. 0 keeps the changes in lock-step with the frame
+    # clock (5 s = 15 frames at 3 Hz), which pins an LED/camera clock offset only to a frame.
+    led_jitter_s: float = 0.0
     led_on_probability: float = 0.5  # chance that an LED is on after a re-randomization
     peer_bias: float = 0.4  # share of time a robot's policy turns to look at the peer (0..1)
     lighting_variation: float = 0.5  # 0: constant light; 1: strong brightness/colour drifts
@@ -50,6 +54,8 @@ class SynthConfig:
     exposure_s: float = 0.01  # exposure time for the motion blur [s]
     jpeg_quality: int = 88  # JPEG quality of the recorded frames (1-100)
     led_rgb: tuple[int, int, int] = (255, 40, 30)  # colour of a lit LED (RGB)
+    # Faults written into the recorded label streams (LEDs, mocap, calibration); see faults.py.
+    faults: FaultConfig = field(default_factory=FaultConfig)
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, bool, str]] = [
@@ -59,6 +65,11 @@ class SynthConfig:
             ("fps", self.fps > 0, "must be > 0"),
             ("mocap_hz", self.mocap_hz >= self.fps, "must be >= fps"),
             ("led_period_s", self.led_period_s > 0, "must be > 0"),
+            (
+                "led_jitter_s",
+                0 <= self.led_jitter_s < self.led_period_s / 2,
+                "must be in [0, led_period_s / 2)",
+            ),
             ("led_on_probability", 0 <= self.led_on_probability <= 1, "must be in [0, 1]"),
             ("peer_bias", 0 <= self.peer_bias <= 1, "must be in [0, 1]"),
             ("lighting_variation", 0 <= self.lighting_variation <= 1, "must be in [0, 1]"),
@@ -84,6 +95,7 @@ class SynthConfig:
         for name, ok, problem in checks:
             if not ok:
                 raise ConfigError(f"{problem}, got {getattr(self, name)!r}", field=name)
+        self.faults.validate(self.duration_s, ROBOT_IDS)
 
     @property
     def duration_s(self) -> float:
@@ -104,6 +116,18 @@ class Synth:
     lighting: policy.LightingDrift
     frame_times: dict[str, np.ndarray]  # per camera robot, int64 ns
     renderer: Renderer
+    recorded: Recorded  # what the label topics carry: the streams above with the faults injected
+
+
+@dataclass
+class Recorded:
+    """The streams as written to the recording (equal to the true ones without faults)."""
+
+    mocap: dict[str, policy.MocapStream]
+    leds: dict[str, policy.LedStream]
+    cam: CameraIntrinsics  # calibration written for every camera
+    flipped: dict[str, np.ndarray]  # per robot (K, n) bool: LED message states inverted
+    dropouts_ns: dict[str, list[tuple[int, int]]]  # per robot: dropped mocap spans [start, end)
 
 
 def camera_for(width: int, height: int) -> CameraIntrinsics:
@@ -149,6 +173,7 @@ def prepare(config: SynthConfig) -> Synth:
             r * config.led_period_s / 2,
             config.led_on_probability,
             led_rng,
+            jitter_s=config.led_jitter_s,
         )
         for r, rid in enumerate(ROBOT_IDS)
     }
@@ -169,7 +194,37 @@ def prepare(config: SynthConfig) -> Synth:
         led_rgb=config.led_rgb,
         seed=config.seed,
     )
-    return Synth(config, robots, cam, scene, traj, mocap, leds, lighting, frame_times, renderer)
+    recorded = inject_faults(config, mocap, leds, cam)
+    return Synth(
+        config, robots, cam, scene, traj, mocap, leds, lighting, frame_times, renderer, recorded
+    )
+
+
+def inject_faults(
+    config: SynthConfig,
+    mocap: dict[str, policy.MocapStream],
+    leds: dict[str, policy.LedStream],
+    cam: CameraIntrinsics,
+) -> Recorded:
+    """The recorded streams: config.faults applied to the true ones (a Generator of its own, so
+    the faults never change the frames, poses or LED states a clean twin of this seed gets)."""
+    f = config.faults
+    rng = np.random.default_rng([config.seed, 0xFA17])
+    recorded_leds, flipped = {}, {}
+    for rid in ROBOT_IDS:
+        stream, flipped[rid] = faults.flip_led_states(leds[rid], f.flip_led_share, rng)
+        recorded_leds[rid] = faults.delay_led_stream(stream, f.led_delay_s)
+    spans = [(START_NS + int(a * 1e9), START_NS + int(b * 1e9)) for a, b in f.mocap_dropouts]
+    dropped = set(f.mocap_dropout_robots or ROBOT_IDS)
+    dropouts = {rid: spans if rid in dropped else [] for rid in ROBOT_IDS}
+    recorded_mocap = {rid: faults.drop_mocap(mocap[rid], dropouts[rid]) for rid in ROBOT_IDS}
+    for rid, stream in recorded_mocap.items():
+        if not len(stream.t_ns):
+            raise ConfigError(
+                f"the dropouts remove every pose sample of {rid}", field="faults.mocap_dropouts"
+            )
+    recorded_cam = faults.perturb_calibration(cam, f.calibration_shift_px, f.calibration_scale)
+    return Recorded(recorded_mocap, recorded_leds, recorded_cam, flipped, dropouts)
 
 
 def render_frame(synth: Synth, camera: str, t_ns: int, frame_number: int) -> tuple[bytes, dict]:
@@ -274,15 +329,15 @@ def geometric_truth(synth: Synth) -> pd.DataFrame:
 
 
 def _events(synth: Synth) -> Iterator[tuple[int, int, str, str, int]]:
-    """All messages in time order: (t_ns, kind rank, kind, robot, index into its stream)."""
+    """All recorded messages in time order: (t_ns, kind rank, kind, robot, index in its stream)."""
 
     def stream(times: np.ndarray, rank: int, kind: str, rid: str) -> Iterator:
         return ((int(t), rank, kind, rid, i) for i, t in enumerate(times))
 
     streams = []
     for rid in ROBOT_IDS:
-        streams.append(stream(synth.mocap[rid].t_ns, 0, "pose", rid))
-        streams.append(stream(synth.leds[rid].t_ns, 1, "leds", rid))
+        streams.append(stream(synth.recorded.mocap[rid].t_ns, 0, "pose", rid))
+        streams.append(stream(synth.recorded.leds[rid].t_ns, 1, "leds", rid))
         streams.append(stream(synth.frame_times[rid], 2, "image", rid))
     return heapq.merge(*streams)
 
@@ -294,12 +349,13 @@ def generate(config: SynthConfig, path: str | Path, progress: bool = True) -> pd
     point in the image and in front, as geometry.robot_visible), peer_pixels and
     peer_pixels_unoccluded (how much of the peer the frame shows, and would without occluders),
     occluded_fraction, led_<name> (the peer's LED states), facing_<name> (as the index defines
-    it), seen_<name> (the LED is drawn, facing the camera and not hidden).
+    it), seen_<name> (the LED is drawn, facing the camera and not hidden), and what the injected
+    faults did (see `fault_columns`).
     """
     from ledpretext.recording import RecordingWriter
 
     synth = prepare(config)
-    cams = {rid: synth.cam for rid in ROBOT_IDS}
+    cams = {rid: synth.recorded.cam for rid in ROBOT_IDS}
     metadata = {
         "source": "ledpretext.synth",
         "synth_config": json.dumps(asdict(config), sort_keys=True),
@@ -312,10 +368,10 @@ def generate(config: SynthConfig, path: str | Path, progress: bool = True) -> pd
     with RecordingWriter(path, robots=synth.robots, cameras=cams, metadata=metadata) as writer:
         for t, _, kind, rid, i in _events(synth):
             if kind == "pose":
-                m = synth.mocap[rid]
+                m = synth.recorded.mocap[rid]
                 writer.write_pose(rid, t, m.position[i], m.quat_xyzw[i])
             elif kind == "leds":
-                writer.write_leds(rid, t, synth.leds[rid].states[i].tolist())
+                writer.write_leds(rid, t, synth.recorded.leds[rid].states[i].tolist())
             else:
                 jpeg, truth = render_frame(synth, rid, t, frame_number[rid])
                 frame_number[rid] += 1
@@ -323,4 +379,40 @@ def generate(config: SynthConfig, path: str | Path, progress: bool = True) -> pd
                 rows.extend(truth["rows"])
                 bar.update(1)
     bar.close()
-    return pd.DataFrame(rows)
+    return fault_columns(synth, pd.DataFrame(rows))
+
+
+def fault_columns(synth: Synth, truth: pd.DataFrame) -> pd.DataFrame:
+    """Add what the faults did to each truth row: label_<name> (the LED label the recording gives,
+    -1 before the first LED message), flipped_<name> (the message in force had that LED inverted),
+    cam_mocap_dropped / peer_mocap_dropped (the frame time is inside a dropped mocap span)."""
+    if not len(truth):
+        return truth
+    out = truth.copy()
+    t = out["t_ns"].to_numpy(np.int64)
+    names = synth.robots[0].led_names
+    labels = np.zeros((len(out), len(names)), np.int8)
+    flipped = np.zeros((len(out), len(names)), bool)
+    for rid in ROBOT_IDS:
+        sel = (out["peer"] == rid).to_numpy()
+        states, k = faults.state_at(t[sel], synth.recorded.leds[rid])
+        labels[sel] = states
+        flipped[sel] = np.where(
+            k[:, None] >= 0, synth.recorded.flipped[rid][np.maximum(k, 0)], False
+        )
+    for j, name in enumerate(names):
+        out[f"label_{name}"] = labels[:, j]
+        out[f"flipped_{name}"] = flipped[:, j]
+    for role in ("camera", "peer"):
+        dropped = np.zeros(len(out), bool)
+        for rid in ROBOT_IDS:
+            sel = (out[role] == rid).to_numpy()
+            dropped[sel] = faults.in_spans(t[sel], synth.recorded.dropouts_ns[rid])
+        out[f"{'cam' if role == 'camera' else 'peer'}_mocap_dropped"] = dropped
+    return out
+
+
+def truth_path(recording: str | Path) -> Path:
+    """Where `ledpretext synth` writes a recording's truth table: beside it, `<stem>.truth.parquet`."""
+    path = Path(recording)
+    return path.with_name(f"{path.stem}.truth.parquet")

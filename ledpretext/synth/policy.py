@@ -311,16 +311,22 @@ def led_stream(
     offset_s: float,
     p_on: float,
     rng: np.random.Generator,
+    jitter_s: float = 0.0,
 ) -> LedStream:
     """Re-randomize every LED (on with probability p_on, independently) every period_s.
 
-    The first state holds from start_ns; changes come at start + offset + k * period.
+    The first state holds from start_ns; changes come at start + offset + k * period, each moved
+    by up to +-jitter_s (uniform; drawn after the states, so jitter 0 gives the same stream).
     """
     period_ns = int(round(period_s * 1e9))
     first = start_ns + int(round(offset_s * 1e9)) % period_ns
     ticks = [start_ns] + [t for t in range(first, end_ns + 1, period_ns) if t > start_ns]
     t = np.array(ticks, np.int64)
-    return LedStream(t, rng.random((len(t), n_leds)) < p_on)
+    states = rng.random((len(t), n_leds)) < p_on
+    if jitter_s > 0 and len(t) > 1:
+        shift = rng.uniform(-jitter_s, jitter_s, len(t) - 1) * 1e9
+        t[1:] = np.clip(t[1:] + np.round(shift).astype(np.int64), start_ns + 1, end_ns)
+    return LedStream(t, states)
 
 
 @dataclass
