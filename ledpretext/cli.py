@@ -7,10 +7,11 @@ from __future__ import annotations
 
 import sys
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Literal
 
 import tyro
 
+from ledpretext.audit.run import AuditConfig
 from ledpretext.errors import LedpretextError
 from ledpretext.evaluate import EvalConfig
 from ledpretext.synth import SynthConfig
@@ -43,10 +44,26 @@ def info(recording: Annotated[Path, tyro.conf.Positional], rebuild_index: bool =
         print(rec.info().format())
 
 
-def train(config: Annotated[TrainConfig, tyro.conf.OmitArgPrefixes]) -> None:
-    """Train a Pretext (LED labels only) or Upperbound (u, v, psi labels) model."""
+def train(
+    config: Annotated[TrainConfig, tyro.conf.arg(name="")], exclude: Path | None = None
+) -> None:
+    """Train a Pretext (LED labels only) or Upperbound (u, v, psi labels) model.
+
+    Args:
+        config: Nested options keep their section as prefix (--data.recordings, --optim.epochs):
+            two sections have a `seed`, so the prefixes cannot be dropped.
+        exclude: Exclusion list of frames to leave out of training and validation (as
+            `ledpretext audit-export` writes it; same as --data.exclude).
+    """
+    from ledpretext.data import read_exclusions
     from ledpretext.train import train as run_training
 
+    if exclude is not None:
+        config.data.exclude = exclude
+    if config.data.exclude is not None:
+        listed = read_exclusions(config.data.exclude)
+        names = sorted({name for name, _ in listed})
+        print(f"exclusion list {config.data.exclude}: {len(listed)} rows of {', '.join(names)}")
     best = run_training(config)
     print(f"best checkpoint: {best}")
 
@@ -63,6 +80,56 @@ def eval(config: Annotated[EvalConfig, tyro.conf.OmitArgPrefixes]) -> None:  # n
         f"[{summary['E_psi_median_lo']:.1f}, {summary['E_psi_median_hi']:.1f}], "
         f"LED AUC {summary['led_auc']:.3f}"
     )
+
+
+def audit(
+    recording: Annotated[Path, tyro.conf.Positional],
+    config: Annotated[AuditConfig, tyro.conf.OmitArgPrefixes],
+) -> None:
+    """Audit a recording's labels: LED labels, LED/camera clock offset, mocap, projection, data.
+
+    Findings go to the SQLite store (--store), where the dashboard's Audit page reviews them.
+
+    Args:
+        recording: The recording (*.mcap) to audit.
+    """
+    from ledpretext.audit.run import format_result, run_audit
+
+    run_id, result = run_audit(recording, config)
+    print(format_result(run_id, config.store, recording, result))
+
+
+def audit_export(
+    recording: Annotated[Path, tyro.conf.Positional],
+    out: Path,
+    store: Path = Path("runs/ledpretext.sqlite"),
+    mode: Literal["reviewed", "score"] = "reviewed",
+    min_score: float = 0.5,
+    kinds: tuple[str, ...] = (),
+    include_unsure: bool = False,
+) -> None:
+    """Write an exclusion list (for `ledpretext train --exclude`) from a recording's audit.
+
+    Args:
+        recording: The audited recording (a path or its file name).
+        out: The exclusion list to write (CSV: recording,row).
+        store: The SQLite store the audit wrote.
+        mode: "reviewed": rows reviewed 'bad label'; "score": rows with a finding of the latest
+            audit scoring at least MIN_SCORE, unless reviewed 'fine' (plus the reviewed-bad ones).
+        min_score: Score bound of the "score" mode.
+        kinds: Only findings of these kinds (default: all).
+        include_unsure: Also rows reviewed 'unsure'.
+    """
+    from ledpretext.audit import AuditStore, ExclusionRule, write_exclusion_list
+    from ledpretext.errors import ConfigError
+
+    if not Path(store).is_file():
+        raise ConfigError(f"no audit store at {store}: run `ledpretext audit` first", "store")
+    rule = ExclusionRule(mode, min_score, kinds, include_unsure)
+    name = Path(recording).name
+    rows = AuditStore(store).excluded_rows(name, rule)
+    write_exclusion_list(out, [(name, r) for r in rows], [f"{name}: {rule.describe()}"])
+    print(f"wrote {out}: {len(rows)} rows of {name} ({rule.describe()})")
 
 
 def serve(
@@ -164,6 +231,8 @@ COMMANDS = {
     "info": info,
     "train": train,
     "eval": eval,
+    "audit": audit,
+    "audit-export": audit_export,
     "serve": serve,
     "render-video": render_video,
 }

@@ -50,7 +50,8 @@ class DataConfig:
     # Black out the camera robot's own barrel, as the reference code does (rows 280-360, cols
     # 270-370 at 640x360), as fractions of the image (x0, y0, x1, y1); None keeps the image whole.
     self_mask: tuple[float, float, float, float] | None = (270 / 640, 280 / 360, 370 / 640, 1.0)
-    # A file of frames to leave out of training (one "recording_name,row" per line, see audits).
+    # A file of frames to leave out of the train and val splits (one "recording_name,row" per
+    # line, as `ledpretext audit-export` writes it; docs/audits.md). Test frames are never left out.
     exclude: Path | None = None
 
     def all_recordings(self) -> tuple[Path, ...]:
@@ -171,6 +172,37 @@ def read_exclusions(path: Path | None) -> set[tuple[str, int]]:
     return out
 
 
+def excluded_rows(recordings: Sequence[Recording], path: Path | None) -> dict[str, np.ndarray]:
+    """Per recording file name, the rows an exclusion list leaves out (checked against them).
+
+    A list that names none of the recordings, or rows past a recording's end, is a mistake (an
+    export of another recording, or of an older version of it) and raises ConfigError.
+    """
+    if path is None:
+        return {}
+    listed = read_exclusions(path)
+    sizes = {Path(rec.path).name: len(rec.index) for rec in recordings}
+    names = sorted({name for name, _ in listed})
+    if listed and not set(names) & set(sizes):
+        raise ConfigError(
+            f"exclusion list {path} names {', '.join(names)}, none of the recordings "
+            f"({', '.join(sorted(sizes))})",
+            field="data.exclude",
+        )
+    out: dict[str, np.ndarray] = {}
+    for name in sizes:
+        rows = np.array(sorted(r for n, r in listed if n == name), np.int64)
+        if len(rows) and (rows[0] < 0 or rows[-1] >= sizes[name]):
+            bad = rows[0] if rows[0] < 0 else rows[-1]
+            raise ConfigError(
+                f"exclusion list {path} names row {bad} of {name}, which has rows 0-"
+                f"{sizes[name] - 1}",
+                field="data.exclude",
+            )
+        out[name] = rows
+    return out
+
+
 @dataclass
 class FrameSet:
     """Frames of one split decoded at the model's input size, with their labels."""
@@ -244,7 +276,9 @@ def load_frames(
 ) -> FrameSet:
     """Decode the frames of one split from all recordings at `size` (W, H)."""
     layout = led_layout(recordings)
-    excluded = read_exclusions(config.exclude) if split == "train" else set()
+    # Reviewed-bad labels would also steer model selection, so validation leaves them out too;
+    # the test split is the measurement and keeps every frame.
+    excluded = excluded_rows(recordings, config.exclude) if split != "test" else {}
     only_visible = config.only_visible if only_visible is None else only_visible
     tables = []
     for rec in recordings:
@@ -252,9 +286,9 @@ def load_frames(
         keep = table["split"] == split
         if only_visible:
             keep &= table["visible"]
-        if excluded:
-            name = Path(rec.path).name
-            keep &= ~np.array([(name, int(r)) in excluded for r in table["row"]], dtype=bool)
+        rows = excluded.get(Path(rec.path).name)
+        if rows is not None:
+            keep &= ~table["row"].isin(rows)
         part = table[keep].copy()
         part["recording"] = str(rec.path)
         part["image_width"] = part["camera"].map(lambda c, r=rec: r.cameras[c].width)

@@ -83,3 +83,39 @@ def test_data_config_validation_names_the_field(tmp_path: Path) -> None:
         DataConfig(recordings=(tmp_path / "missing.mcap",)).validate()
     with pytest.raises(ConfigError, match="val_share"):
         DataConfig(recordings=(tmp_path,), split=SplitConfig(val_share=1.5)).validate()
+
+
+def test_an_exclusion_list_leaves_rows_out_of_train_and_val_only(recording_factory) -> None:
+    from ledpretext.data import load_frames
+    from ledpretext.recording import Recording
+
+    written = recording_factory(duration_s=12.0)
+    rec = Recording.open(written.path)
+    config = DataConfig(
+        recordings=(written.path,),
+        split=SplitConfig(block_s=3.0, val_share=0.25, test_share=0.25, guard_s=0.0),
+        only_visible=False,
+    )
+    whole = {
+        s: load_frames([rec], config, s, (32, 18), progress=False) for s in ("train", "val", "test")
+    }
+    rows = {s: set(f.table["row"]) for s, f in whole.items()}
+    dropped = sorted(rows["train"])[:3] + sorted(rows["val"])[:2] + sorted(rows["test"])[:2]
+    path = written.path.parent / "exclude.csv"
+    path.write_text(
+        "# test\nrecording,row\n" + "".join(f"{written.path.name},{r}\n" for r in dropped)
+    )
+    config.exclude = path
+    for split, kept in rows.items():
+        frames = load_frames([rec], config, split, (32, 18), progress=False)
+        left = set(frames.table["row"])
+        expected = kept if split == "test" else kept - set(dropped)
+        assert left == expected, split
+        assert len(frames.images) == len(left)
+    path.write_text("other.mcap,1\n")
+    with pytest.raises(ConfigError, match="none of the recordings"):
+        load_frames([rec], config, "train", (32, 18), progress=False)
+    path.write_text(f"{written.path.name},{len(rec.index)}\n")
+    with pytest.raises(ConfigError, match="which has rows 0-"):
+        load_frames([rec], config, "train", (32, 18), progress=False)
+    rec.close()

@@ -26,9 +26,15 @@ FAULTS = FaultConfig(
 )
 
 
-def tiny(faults: FaultConfig = FaultConfig()) -> SynthConfig:
+def tiny(faults: FaultConfig | None = None) -> SynthConfig:
     return SynthConfig(
-        minutes=0.2, seed=5, width=160, height=90, peer_bias=0.8, led_period_s=2.0, faults=faults
+        minutes=0.2,
+        seed=5,
+        width=160,
+        height=90,
+        peer_bias=0.8,
+        led_period_s=2.0,
+        faults=faults or FaultConfig(),
     )
 
 
@@ -36,8 +42,11 @@ def tiny(faults: FaultConfig = FaultConfig()) -> SynthConfig:
 def pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pd.DataFrame, Path, pd.DataFrame]:
     folder = tmp_path_factory.mktemp("faults")
     faulty, clean = folder / "faulty.mcap", folder / "clean.mcap"
-    return faulty, generate(tiny(FAULTS), faulty, progress=False), clean, generate(
-        tiny(), clean, progress=False
+    return (
+        faulty,
+        generate(tiny(FAULTS), faulty, progress=False),
+        clean,
+        generate(tiny(), clean, progress=False),
     )
 
 

@@ -1,0 +1,279 @@
+"""Projection audits: mocap says "in view" where the model sees nothing (or the reverse), and a
+camera calibration the model's positions disagree with by a constant offset (pure).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from ledpretext.audit.findings import (
+    CALIBRATION,
+    PROJECTED_INSIDE,
+    PROJECTED_OUTSIDE,
+    Finding,
+    records,
+    row_finding,
+)
+from ledpretext.audit.labelnoise import auc, label_error_posterior, logit
+from ledpretext.audit.predictions import aligned
+
+
+@dataclass(frozen=True)
+class ProjectionOptions:
+    # The model's presence score must tell in-view from out-of-view frames at least this well
+    # (ROC AUC against the mocap label) for its disagreements to mean anything.
+    min_auc: float = 0.75
+    # A calibration offset below this share of the image width is not reported.
+    min_calibration_offset: float = 0.02
+    min_calibration_rows: int = 30
+    block_s: float = 10.0  # bootstrap block length for the calibration offset (frames correlate)
+    bootstrap: int = 300
+    seed: int = 0
+
+
+@dataclass
+class ProjectionStats:
+    n_frames: int = 0
+    auc: float = float("nan")  # of the presence score against mocap's "in view"
+    separation: float = float("nan")  # d' of the presence logits of in-view and out-of-view
+    flagged_outside: int = 0
+    flagged_inside: int = 0
+    note: str = ""
+    calibration: dict[str, dict] = field(default_factory=dict)  # per camera
+
+
+def frame_rows(index: pd.DataFrame) -> pd.DataFrame:
+    """One row per frame: its visible peer's row if exactly one is visible, its only row if it has
+    one peer; frames with several visible peers (or several peers, none visible) are left out,
+    since the network's single position cannot be matched to one of them."""
+    visible = index["visible"].to_numpy(bool)
+    frames = index["frame"].to_numpy()
+    n_rows = pd.Series(1, index=frames).groupby(level=0).transform("sum").to_numpy()
+    n_vis = pd.Series(visible, index=frames).groupby(level=0).transform("sum").to_numpy()
+    keep = (visible & (n_vis == 1)) | ((n_rows == 1) & (n_vis == 0))
+    return index[keep]
+
+
+def projection_findings(
+    index: pd.DataFrame,
+    predictions: pd.DataFrame,
+    options: ProjectionOptions = ProjectionOptions(),
+) -> tuple[list[Finding], ProjectionStats, np.ndarray]:
+    """Frames where the model confidently contradicts mocap's "in view".
+
+    `label_error_posterior` on the logit of the presence score (`p_peak`) against the index's
+    `visible`, one frame per unit. Also returns, per index row, whether the model sees the peer
+    (the fit's class 1 is the more likely one; NaN where not judged), for the calibration audit.
+    """
+    index = index.reset_index(drop=True)
+    stats = ProjectionStats()
+    sees = np.full(len(index), np.nan)
+    frames = frame_rows(index)
+    score = aligned(predictions, frames, "p_peak")
+    use = np.isfinite(score)
+    frames, score = frames[use], score[use]
+    stats.n_frames = len(frames)
+    labels = frames["visible"].to_numpy(bool)
+    if len(frames) < 10 or labels.all() or not labels.any():
+        stats.note = "needs frames with and without the peer in view"
+        return [], stats, sees
+    stats.auc = auc(score, labels)
+    if not stats.auc >= options.min_auc:
+        stats.note = (
+            f"the model's presence score tells in-view from out-of-view frames with AUC "
+            f"{stats.auc:.2f} < {options.min_auc}: projection audit skipped"
+        )
+        return [], stats, sees
+    fit = label_error_posterior(labels.astype(np.int64), logit(score))
+    if fit is None:
+        stats.note = "too few frames with or without the peer in view"
+        return [], stats, sees
+    stats.separation = fit.separation
+    # Units are the frames in order (ids 0..n-1), so the fit's arrays line up with `frames`.
+    p_wrong = fit.p_wrong
+    sees[frames.index.to_numpy()] = np.where(labels, 1.0 - p_wrong, p_wrong)
+    mean_in = float(score[labels].mean())
+    findings = []
+    t0 = int(index["t_ns"].min())
+    flagged = np.flatnonzero(fit.flagged)
+    for k, r in zip(flagged, records(frames.iloc[flagged], "u", "v", "depth"), strict=True):
+        when = f"{(int(r['t_ns']) - t0) / 1e9:.2f} s"
+        if labels[k]:
+            stats.flagged_inside += 1
+            text = (
+                f"mocap projects {r['peer']} into the image at ({r['u']:.0f}, {r['v']:.0f}) px, "
+                f"{r['depth']:.2f} m away, but the model's P_n peak holds only {score[k]:.0%} of "
+                f"the mass (in-view frames: {mean_in:.0%} on average; {when}): occluded, or "
+                "the pose is wrong"
+            )
+            kind = PROJECTED_INSIDE
+        else:
+            stats.flagged_outside += 1
+            where = (
+                f"outside the image at ({r['u']:.0f}, {r['v']:.0f}) px"
+                if np.isfinite(r["u"])
+                else "behind the camera"
+            )
+            u, v = predictions_at(predictions, int(r["row"]))
+            text = (
+                f"mocap puts {r['peer']} {where}, but the model's P_n peak holds {score[k]:.0%} "
+                f"of the mass at ({u:.0f}, {v:.0f}) px, as on in-view frames ({mean_in:.0%} on "
+                f"average; {when})"
+            )
+            kind = PROJECTED_OUTSIDE
+        findings.append(
+            row_finding(
+                r, kind, float(p_wrong[k]), text, subject=str(r["peer"]), p_peak=float(score[k])
+            )
+        )
+    return findings, stats, sees
+
+
+def predictions_at(predictions: pd.DataFrame, row: int) -> tuple[float, float]:
+    hit = predictions[predictions["row"] == row]
+    if not len(hit):
+        return float("nan"), float("nan")
+    return float(hit["u_pred"].iloc[0]), float(hit["v_pred"].iloc[0])
+
+
+@dataclass(frozen=True)
+class CalibrationFit:
+    """Offset of the model's positions from the projections: d = c + k / depth, per axis."""
+
+    camera: str
+    n: int
+    offset_px: tuple[float, float]  # c = (c_u, c_v): the same at every distance
+    ci_u: tuple[float, float]
+    ci_v: tuple[float, float]
+    depth_term: tuple[float, float]  # k [px m]: what the model tracks vs the reference point
+    share_above: float  # bootstrap share with |c| above the bound
+    bound_px: float
+    example_row: int
+
+    @property
+    def significant(self) -> bool:
+        excludes_zero = self.ci_u[0] > 0 or self.ci_u[1] < 0 or self.ci_v[0] > 0 or self.ci_v[1] < 0
+        return excludes_zero and float(np.hypot(*self.offset_px)) >= self.bound_px
+
+
+def fit_offsets(
+    du: np.ndarray, dv: np.ndarray, inv_depth: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """Least-squares (c, k) per axis of d = c + k / depth; returns (c (2,), k (2,))."""
+    X = np.stack([np.ones_like(inv_depth), inv_depth], axis=1)
+    coef, *_ = np.linalg.lstsq(X, np.stack([du, dv], axis=1), rcond=None)
+    return coef[0], coef[1]
+
+
+def calibration_fit(
+    part: pd.DataFrame,
+    u_pred: np.ndarray,
+    v_pred: np.ndarray,
+    width: int,
+    options: ProjectionOptions,
+) -> CalibrationFit | None:
+    """The constant offset of one camera's confident in-view rows, with block-bootstrap CIs.
+
+    A principal-point (or mount-rotation) error moves every projection by the same pixels; what
+    the model localizes instead of the reference point (e.g. the lit LEDs above it) is a fixed
+    3D offset, whose image shift falls with distance: the 1/depth term takes it. Rows more than
+    four robust standard deviations off the median are left out (misdetections).
+    """
+    du = u_pred - part["u"].to_numpy()
+    dv = v_pred - part["v"].to_numpy()
+    depth = part["depth"].to_numpy()
+    ok = np.isfinite(du) & np.isfinite(dv) & (depth > 0)
+    for d in (du, dv):
+        med = np.median(d[ok]) if ok.any() else 0.0
+        mad = 1.4826 * np.median(np.abs(d[ok] - med)) if ok.any() else 0.0
+        ok &= np.abs(d - med) <= 4 * max(mad, 1.0)
+    if ok.sum() < options.min_calibration_rows:
+        return None
+    du, dv, inv = du[ok], dv[ok], 1.0 / depth[ok]
+    t = part["t_ns"].to_numpy()[ok]
+    c, k = fit_offsets(du, dv, inv)
+    blocks = np.floor((t - t.min()) / (options.block_s * 1e9)).astype(np.int64)
+    ids = np.unique(blocks)
+    rng = np.random.default_rng(options.seed)
+    bound = options.min_calibration_offset * width
+    boot = []
+    for _ in range(options.bootstrap):
+        pick = rng.choice(ids, len(ids))
+        sel = np.concatenate([np.flatnonzero(blocks == b) for b in pick])
+        if len(np.unique(inv[sel])) < 2:
+            continue
+        boot.append(fit_offsets(du[sel], dv[sel], inv[sel])[0])
+    boot_arr = np.array(boot) if boot else np.zeros((1, 2)) + c
+    ci_u = (float(np.percentile(boot_arr[:, 0], 2.5)), float(np.percentile(boot_arr[:, 0], 97.5)))
+    ci_v = (float(np.percentile(boot_arr[:, 1], 2.5)), float(np.percentile(boot_arr[:, 1], 97.5)))
+    share = float((np.hypot(boot_arr[:, 0], boot_arr[:, 1]) >= bound).mean())
+    residual = np.hypot(du - c[0] - k[0] * inv, dv - c[1] - k[1] * inv)
+    offsets = np.hypot(du - c[0], dv - c[1])
+    example = int(part["row"].to_numpy()[ok][np.argmin(offsets + residual)])
+    return CalibrationFit(
+        camera=str(part["camera"].iloc[0]),
+        n=int(ok.sum()),
+        offset_px=(float(c[0]), float(c[1])),
+        ci_u=ci_u,
+        ci_v=ci_v,
+        depth_term=(float(k[0]), float(k[1])),
+        share_above=share,
+        bound_px=bound,
+        example_row=example,
+    )
+
+
+def calibration_findings(
+    index: pd.DataFrame,
+    predictions: pd.DataFrame,
+    sees: np.ndarray,
+    widths: dict[str, int],
+    options: ProjectionOptions = ProjectionOptions(),
+) -> tuple[list[Finding], dict[str, dict]]:
+    """Per camera: a finding when its confident in-view rows sit off the projection by a constant.
+
+    `sees` (from `projection_findings`) picks rows where the model sees the peer (>= 0.5).
+    """
+    index = index.reset_index(drop=True)
+    findings, summary = [], {}
+    confident = np.nan_to_num(sees, nan=0.0) >= 0.5
+    u_pred = aligned(predictions, index, "u_pred")
+    v_pred = aligned(predictions, index, "v_pred")
+    for camera in sorted(index["camera"].unique()):
+        sel = (index["camera"] == camera).to_numpy() & confident & index["visible"].to_numpy(bool)
+        fit = calibration_fit(
+            index[sel], u_pred[sel], v_pred[sel], widths.get(str(camera), 640), options
+        )
+        if fit is None:
+            summary[str(camera)] = {"note": "too few confident in-view frames"}
+            continue
+        summary[str(camera)] = {
+            "n": fit.n,
+            "offset_px": fit.offset_px,
+            "ci_u": fit.ci_u,
+            "ci_v": fit.ci_v,
+            "depth_term": fit.depth_term,
+            "significant": fit.significant,
+        }
+        if not fit.significant:
+            continue
+        cu, cv = fit.offset_px
+        findings.append(
+            Finding(
+                kind=CALIBRATION,
+                score=fit.share_above,
+                explanation=(
+                    f"the model's position sits ({cu:+.1f}, {cv:+.1f}) px from the projection at "
+                    f"every distance (95% CI u {fit.ci_u[0]:+.1f} .. {fit.ci_u[1]:+.1f}, "
+                    f"v {fit.ci_v[0]:+.1f} .. {fit.ci_v[1]:+.1f}; {fit.n} confident in-view "
+                    f"frames of {camera}): {camera}'s calibration (principal point or camera "
+                    f"mount rotation) may be off by about ({-cu:+.1f}, {-cv:+.1f}) px"
+                ),
+                camera=str(camera),
+                data={**summary[str(camera)], "example_row": fit.example_row},
+            )
+        )
+    return findings, summary

@@ -1,0 +1,252 @@
+"""`AuditConfig` (the `ledpretext audit` command's) and the runner: every audit over one recording,
+its findings stored in the SQLite store.
+
+`audit_index` is the whole audit as a function of the recording's data (index, raw streams,
+predictions) and returns findings and a summary; `run_audit` reads those from a recording and a
+checkpoint, then stores the result.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import Counter
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+
+from ledpretext.audit import datafaults, leds, mocap, projection
+from ledpretext.audit.findings import Finding
+from ledpretext.audit.store import AuditStore, now_utc
+from ledpretext.configio import to_dict
+from ledpretext.errors import ConfigError
+from ledpretext.recording import Recording
+from ledpretext.robots import CameraIntrinsics
+
+
+@dataclass
+class AuditConfig:
+    """Options of `ledpretext audit RECORDING` (the recording itself is an argument)."""
+
+    # Checkpoints for the audits that need the model (LED labels, clock offset, projection). With
+    # several, each row is predicted by one that did not train on it (cross-fitting).
+    checkpoint: tuple[Path, ...] = ()
+    store: Path = Path("runs/ledpretext.sqlite")  # the project's SQLite store (findings go here)
+    images: bool = True  # decode every frame to find undecodable or cut-off images
+    max_speed_m_s: float = 4.0  # mocap faster than this between two samples is a jump [m/s]
+    max_yaw_rate_deg_s: float = 720.0  # mocap turning faster than this is a jump [deg/s]
+    offset_max_ms: float = 1000.0  # LED/camera clock offsets searched: -max .. +max [ms]
+    offset_step_ms: float = 5.0  # grid of the offset search [ms]
+    offset_tolerance_ms: float = 25.0  # the offset's confidence: P(|error| <= this)
+    min_offset_ms: float = 20.0  # smaller offsets are not reported as a fault [ms]
+    min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
+    min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
+    bootstrap: int = 200  # resamples for the offset and calibration intervals
+    seed: int = 0  # of the bootstrap resamples
+    device: str = "auto"  # torch device for the predictions: "auto", "cpu", "cuda"
+    batch_size: int = 64
+    progress: bool = True
+
+    def validate(self) -> None:
+        for path in self.checkpoint:
+            if not Path(path).is_file():
+                raise ConfigError(f"no such checkpoint: {path}", field="checkpoint")
+        checks = [
+            ("max_speed_m_s", self.max_speed_m_s > 0),
+            ("max_yaw_rate_deg_s", self.max_yaw_rate_deg_s > 0),
+            ("offset_max_ms", self.offset_max_ms > 0),
+            ("offset_step_ms", 0 < self.offset_step_ms <= self.offset_max_ms),
+            ("offset_tolerance_ms", self.offset_tolerance_ms > 0),
+            ("bootstrap", self.bootstrap >= 10),
+            ("batch_size", self.batch_size >= 1),
+        ]
+        for name, ok in checks:
+            if not ok:
+                raise ConfigError(f"invalid value {getattr(self, name)!r}", field=name)
+
+    def mocap_options(self) -> mocap.MocapOptions:
+        return mocap.MocapOptions(self.max_speed_m_s, self.max_yaw_rate_deg_s)
+
+    def offset_options(self) -> leds.OffsetOptions:
+        return leds.OffsetOptions(
+            max_ms=self.offset_max_ms,
+            step_ms=self.offset_step_ms,
+            tolerance_ms=self.offset_tolerance_ms,
+            min_offset_ms=self.min_offset_ms,
+            bootstrap=self.bootstrap,
+            seed=self.seed,
+        )
+
+    def projection_options(self) -> projection.ProjectionOptions:
+        return projection.ProjectionOptions(
+            min_auc=self.min_presence_auc,
+            min_calibration_offset=self.min_calibration_offset,
+            bootstrap=self.bootstrap,
+            seed=self.seed,
+        )
+
+
+@dataclass
+class AuditResult:
+    findings: list[Finding]
+    summary: dict[str, Any] = field(default_factory=dict)  # JSON-able: what each audit measured
+
+    def counts(self) -> dict[str, int]:
+        return dict(Counter(f.kind for f in self.findings))
+
+
+def audit_index(
+    index: pd.DataFrame,
+    *,
+    led_names: Sequence[str],
+    led_events: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    poses: Mapping[str, tuple[np.ndarray, np.ndarray, np.ndarray]],
+    cameras: Mapping[str, CameraIntrinsics],
+    predictions: pd.DataFrame | None = None,
+    read_jpeg: Callable[[int], bytes] | None = None,
+    config: AuditConfig | None = None,
+) -> AuditResult:
+    """Every audit over one recording's data. Without predictions the model audits are skipped;
+    without `read_jpeg` the images are not decoded."""
+    config = config or AuditConfig()
+    index = index.reset_index(drop=True)
+    period = leds.frame_period_s(index)
+    findings: list[Finding] = []
+    notes: list[str] = []
+    summary: dict[str, Any] = {"rows": len(index), "frame_period_s": period}
+
+    findings += datafaults.timestamp_findings(index)
+    findings += datafaults.stream_timestamp_findings(
+        {r: p[0] for r, p in poses.items()}, {r: e[0] for r, e in led_events.items()}
+    )
+    if read_jpeg is not None:
+        findings += datafaults.image_findings(index, read_jpeg, cameras)
+    else:
+        notes.append("images not decoded")
+    if not math.isfinite(period):
+        notes.append("fewer than two frames per camera: mocap gaps not judged")
+    findings += mocap.mocap_findings(index, poses, period, config.mocap_options())
+
+    if predictions is None:
+        notes.append("no checkpoint: LED, clock-offset and projection audits skipped")
+    else:
+        summary["predictions"] = {
+            "rows": int(np.isfinite(predictions.get("u_pred", pd.Series(dtype=float))).sum()),
+            "held_out_share": float(predictions["held_out"].mean())
+            if "held_out" in predictions and len(predictions)
+            else None,
+        }
+        found, model_notes = _model_audits(
+            index, predictions, led_names, led_events, cameras, config, summary
+        )
+        findings += found
+        notes += model_notes
+    summary["notes"] = notes
+    summary["counts"] = dict(Counter(f.kind for f in findings))
+    return AuditResult(findings, summary)
+
+
+def _model_audits(
+    index: pd.DataFrame,
+    predictions: pd.DataFrame,
+    led_names: Sequence[str],
+    led_events: Mapping[str, tuple[np.ndarray, np.ndarray]],
+    cameras: Mapping[str, CameraIntrinsics],
+    config: AuditConfig,
+    summary: dict[str, Any],
+) -> tuple[list[Finding], list[str]]:
+    """LED, clock-offset and projection audits; what they measured goes into `summary`."""
+    findings: list[Finding] = []
+    notes: list[str] = []
+    estimates = leds.estimate_clock_offsets(
+        index, predictions, led_events, led_names, config.offset_options()
+    )
+    summary["clock_offsets"] = [e.to_dict() for e in estimates]
+    findings += leds.clock_offset_findings(estimates)
+    stale = leds.stale_label_findings(index, led_events, led_names, estimates)
+    findings += stale
+    explained = {(int(f.row), str(f.subject)) for f in stale if f.row is not None}
+    led_findings, led_stats = leds.led_label_findings(
+        index, predictions, led_names, led_events, explained
+    )
+    findings += led_findings
+    summary["led_labels"] = [asdict(s) for s in led_stats]
+    notes += [f"LED {s.led}: {s.note}" for s in led_stats if s.note]
+
+    options = config.projection_options()
+    projected, stats, sees = projection.projection_findings(index, predictions, options)
+    findings += projected
+    widths = {c: cam.width for c, cam in cameras.items()}
+    calibration, cal_summary = projection.calibration_findings(
+        index, predictions, sees, widths, options
+    )
+    findings += calibration
+    stats.calibration = cal_summary
+    summary["projection"] = asdict(stats)
+    if stats.note:
+        notes.append(stats.note)
+    return findings, notes
+
+
+def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
+    """Audit a recording (with the checkpoints' predictions) and store it; returns the run id."""
+    from ledpretext.audit.predictions import predict_rows
+    from ledpretext.train import resolve_device
+
+    if not Path(recording).is_file():
+        raise ConfigError(f"no such recording: {recording}", field="recording")
+    config.validate()
+    started = now_utc()
+    with Recording.open(recording) as rec:
+        predictions, notes = None, []
+        if config.checkpoint:
+            predictions, notes = predict_rows(
+                rec,
+                config.checkpoint,
+                device=resolve_device(config.device),
+                batch_size=config.batch_size,
+                progress=config.progress,
+            )
+        robots = sorted(rec.robots)
+        result = audit_index(
+            rec.index,
+            led_names=rec.led_names,
+            led_events={r: rec.led_events(r) for r in robots},
+            poses={r: rec.poses(r) for r in robots},
+            cameras=rec.cameras,
+            predictions=predictions,
+            read_jpeg=rec.jpeg if config.images else None,
+            config=config,
+        )
+    result.summary["checkpoint_notes"] = notes
+    store = AuditStore(config.store)
+    run_id = store.save_run(
+        Path(recording),
+        result.findings,
+        started_at=started,
+        checkpoints=[str(Path(p).resolve()) for p in config.checkpoint],
+        config=to_dict(config),
+        summary=result.summary,
+    )
+    return run_id, result
+
+
+def format_result(run_id: int, store: Path, recording: Path, result: AuditResult) -> str:
+    """The CLI's report: counts per kind, clock offsets, notes."""
+    from ledpretext.audit.findings import KINDS
+
+    counts = result.counts()
+    lines = [f"audit of {recording}: {len(result.findings)} findings (run {run_id} in {store})"]
+    for kind, info in KINDS.items():
+        if counts.get(kind):
+            top = max(f.score for f in result.findings if f.kind == kind)
+            lines.append(f"  {kind:<20} {counts[kind]:>6}  top score {top:.2f}  ({info.title})")
+    for e in result.summary.get("clock_offsets", []):
+        estimate = leds.OffsetEstimate(**{**e, "ci_ms": tuple(e["ci_ms"])})
+        lines.append(f"clock offset {estimate.describe()}")
+    for note in result.summary.get("notes", []) + result.summary.get("checkpoint_notes", []):
+        lines.append(f"note: {note}")
+    return "\n".join(lines)

@@ -1,0 +1,459 @@
+"""The audit tables of the project's SQLite store (`runs/ledpretext.sqlite`, shared with the job
+tables): audit runs, their findings, and reviews.
+
+Every table is prefixed `audit_`. Each use opens its own connection (WAL journal, busy timeout),
+so the CLI, the dashboard and the job runner can write the same file. A review belongs to a
+finding's identity (recording file name, row, kind, subject, camera), not to one run's finding id:
+it still holds after the audit is run again.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import sqlite3
+from collections.abc import Iterator, Sequence
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from ledpretext.audit.findings import KINDS, Finding
+from ledpretext.errors import ConfigError
+
+Verdict = Literal["bad_label", "fine", "unsure"]
+VERDICTS: tuple[str, ...] = ("bad_label", "fine", "unsure")
+SCHEMA_VERSION = "1"
+SORTABLE = ("score", "row", "t_ns", "kind", "id")
+
+_SCHEMA = """
+CREATE TABLE IF NOT EXISTS audit_meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
+CREATE TABLE IF NOT EXISTS audit_run (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    recording TEXT NOT NULL,
+    recording_path TEXT NOT NULL,
+    started_at TEXT NOT NULL,
+    finished_at TEXT NOT NULL,
+    checkpoints TEXT NOT NULL,
+    config TEXT NOT NULL,
+    summary TEXT NOT NULL
+);
+CREATE TABLE IF NOT EXISTS audit_finding (
+    id INTEGER PRIMARY KEY AUTOINCREMENT,
+    run_id INTEGER NOT NULL REFERENCES audit_run(id) ON DELETE CASCADE,
+    recording TEXT NOT NULL,
+    row INTEGER,
+    frame INTEGER,
+    camera TEXT NOT NULL DEFAULT '',
+    peer TEXT NOT NULL DEFAULT '',
+    t_ns INTEGER,
+    kind TEXT NOT NULL,
+    subject TEXT NOT NULL DEFAULT '',
+    score REAL NOT NULL,
+    explanation TEXT NOT NULL,
+    data TEXT NOT NULL DEFAULT '{}'
+);
+CREATE INDEX IF NOT EXISTS audit_finding_run ON audit_finding (run_id, kind, score);
+CREATE TABLE IF NOT EXISTS audit_review (
+    recording TEXT NOT NULL,
+    row INTEGER NOT NULL,
+    kind TEXT NOT NULL,
+    subject TEXT NOT NULL,
+    camera TEXT NOT NULL,
+    verdict TEXT NOT NULL CHECK (verdict IN ('bad_label', 'fine', 'unsure')),
+    reviewed_at TEXT NOT NULL,
+    reviewer TEXT NOT NULL DEFAULT '',
+    PRIMARY KEY (recording, row, kind, subject, camera)
+);
+"""
+
+# A finding joined with its review (row -1 and '' stand for "none" in review keys).
+_JOINED = """
+SELECT f.*, r.verdict AS verdict, r.reviewed_at AS reviewed_at
+FROM audit_finding AS f
+LEFT JOIN audit_review AS r
+  ON r.recording = f.recording AND r.row = COALESCE(f.row, -1) AND r.kind = f.kind
+ AND r.subject = f.subject AND r.camera = f.camera
+"""
+
+
+def now_utc() -> str:
+    return datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds").replace("+00:00", "Z")
+
+
+@dataclass(frozen=True)
+class RunRecord:
+    id: int
+    recording: str  # file name: what exclusion lists name
+    recording_path: str
+    started_at: str
+    finished_at: str
+    checkpoints: list[str]
+    config: dict[str, Any]
+    summary: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class StoredFinding:
+    id: int
+    run_id: int
+    recording: str
+    kind: str
+    score: float
+    explanation: str
+    row: int | None
+    frame: int | None
+    camera: str
+    peer: str
+    t_ns: int | None
+    subject: str
+    data: dict[str, Any]
+    verdict: str | None
+    reviewed_at: str | None
+
+
+@dataclass(frozen=True)
+class FindingPage:
+    total: int
+    findings: list[StoredFinding]
+
+
+@dataclass(frozen=True)
+class ExclusionRule:
+    """Which rows an exclusion list takes from a recording's audit.
+
+    "reviewed": rows a reviewer marked "bad label" (and "unsure" with include_unsure), from every
+    review of the recording. "score": rows with a finding of the latest run scoring at least
+    min_score, except those reviewed "fine", plus the reviewed-bad ones.
+    """
+
+    mode: Literal["reviewed", "score"] = "reviewed"
+    min_score: float = 0.5
+    kinds: tuple[str, ...] = ()  # only findings of these kinds (empty: all)
+    include_unsure: bool = False
+
+    def describe(self) -> str:
+        kinds = f" of kinds {', '.join(self.kinds)}" if self.kinds else ""
+        if self.mode == "reviewed":
+            also = " or 'unsure'" if self.include_unsure else ""
+            return f"rows reviewed 'bad label'{also}{kinds}"
+        return f"rows with a finding{kinds} scoring >= {self.min_score:g}, unless reviewed 'fine'"
+
+    def validate(self) -> None:
+        if self.mode not in ("reviewed", "score"):
+            raise ConfigError(f"must be 'reviewed' or 'score', got {self.mode!r}", field="mode")
+        unknown = [k for k in self.kinds if k not in KINDS]
+        if unknown:
+            raise ConfigError(f"unknown kinds {unknown}; kinds: {', '.join(KINDS)}", field="kinds")
+        if not 0.0 <= self.min_score <= 1.0:
+            raise ConfigError(f"must be in [0, 1], got {self.min_score}", field="min_score")
+
+
+@dataclass
+class AuditStore:
+    """The audit tables of one SQLite file (created on first use)."""
+
+    path: Path
+    timeout_s: float = 10.0
+    _ready: bool = field(default=False, init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        self.path = Path(self.path)
+
+    @contextmanager
+    def connect(self) -> Iterator[sqlite3.Connection]:
+        """One connection for one use: committed on success, rolled back on error, then closed."""
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            conn = sqlite3.connect(self.path, timeout=self.timeout_s)
+        except sqlite3.Error as exc:
+            raise ConfigError(f"cannot open the store: {exc}", path=self.path) from exc
+        conn.row_factory = sqlite3.Row
+        try:
+            conn.execute(f"PRAGMA busy_timeout = {int(self.timeout_s * 1000)}")
+            conn.execute("PRAGMA journal_mode = WAL")
+            conn.execute("PRAGMA foreign_keys = ON")
+            if not self._ready:
+                conn.executescript(_SCHEMA)
+                conn.execute(
+                    "INSERT OR IGNORE INTO audit_meta (key, value) VALUES ('schema_version', ?)",
+                    (SCHEMA_VERSION,),
+                )
+                self._ready = True
+            yield conn
+            conn.commit()
+        except BaseException:
+            conn.rollback()
+            raise
+        finally:
+            conn.close()
+
+    # --- runs ---
+
+    def save_run(
+        self,
+        recording_path: Path,
+        findings: Sequence[Finding],
+        *,
+        started_at: str,
+        checkpoints: Sequence[str] = (),
+        config: dict[str, Any] | None = None,
+        summary: dict[str, Any] | None = None,
+    ) -> int:
+        """Store one audit of a recording with its findings (one transaction); returns its id."""
+        name = Path(recording_path).name
+        with self.connect() as conn:
+            cur = conn.execute(
+                "INSERT INTO audit_run (recording, recording_path, started_at, finished_at, "
+                "checkpoints, config, summary) VALUES (?, ?, ?, ?, ?, ?, ?)",
+                (
+                    name,
+                    str(Path(recording_path).resolve()),
+                    started_at,
+                    now_utc(),
+                    _dumps(list(checkpoints)),
+                    _dumps(config or {}),
+                    _dumps(summary or {}),
+                ),
+            )
+            run_id = int(cur.lastrowid or 0)
+            conn.executemany(
+                "INSERT INTO audit_finding (run_id, recording, row, frame, camera, peer, t_ns, "
+                "kind, subject, score, explanation, data) "
+                "VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                [
+                    (
+                        run_id,
+                        name,
+                        f.row,
+                        f.frame,
+                        f.camera or "",
+                        f.peer or "",
+                        f.t_ns,
+                        f.kind,
+                        f.subject or "",
+                        float(f.score),
+                        f.explanation,
+                        _dumps(f.data),
+                    )
+                    for f in findings
+                ],
+            )
+        return run_id
+
+    def runs(self, recording: str | None = None) -> list[RunRecord]:
+        """Audit runs, newest first; of one recording (file name) when given."""
+        query = "SELECT * FROM audit_run"
+        args: tuple[Any, ...] = ()
+        if recording is not None:
+            query += " WHERE recording = ?"
+            args = (recording,)
+        with self.connect() as conn:
+            rows = conn.execute(query + " ORDER BY id DESC", args).fetchall()
+        return [_run(r) for r in rows]
+
+    def run(self, run_id: int) -> RunRecord:
+        with self.connect() as conn:
+            row = conn.execute("SELECT * FROM audit_run WHERE id = ?", (run_id,)).fetchone()
+        if row is None:
+            raise LookupError(f"no audit run {run_id} in {self.path}")
+        return _run(row)
+
+    def latest_run(self, recording_path: Path) -> RunRecord | None:
+        """The newest run of this file; else the newest of a recording with its file name."""
+        runs = self.runs(Path(recording_path).name)
+        resolved = str(Path(recording_path).resolve())
+        same = [r for r in runs if r.recording_path == resolved]
+        return (same or runs or [None])[0]
+
+    # --- findings ---
+
+    def findings(
+        self,
+        run_id: int,
+        *,
+        kinds: Sequence[str] = (),
+        min_score: float | None = None,
+        verdict: str | None = None,
+        sort: str = "score",
+        descending: bool = True,
+        offset: int = 0,
+        limit: int = 100,
+    ) -> FindingPage:
+        """One page of a run's findings with their reviews. `verdict` filters by review:
+        a verdict name, or "unreviewed"."""
+        if sort not in SORTABLE:
+            raise ConfigError(f"cannot sort by {sort!r}; columns: {', '.join(SORTABLE)}", "sort")
+        where, args = ["f.run_id = ?"], [run_id]
+        if kinds:
+            where.append(f"f.kind IN ({', '.join('?' * len(kinds))})")
+            args += list(kinds)
+        if min_score is not None:
+            where.append("f.score >= ?")
+            args.append(min_score)
+        if verdict == "unreviewed":
+            where.append("r.verdict IS NULL")
+        elif verdict is not None:
+            if verdict not in VERDICTS:
+                raise ConfigError(
+                    f"must be one of {', '.join(VERDICTS)} or 'unreviewed', got {verdict!r}",
+                    "verdict",
+                )
+            where.append("r.verdict = ?")
+            args.append(verdict)
+        clause = " WHERE " + " AND ".join(where)
+        direction = "DESC" if descending else "ASC"
+        order = f" ORDER BY f.{sort} {direction}, f.id ASC LIMIT ? OFFSET ?"
+        with self.connect() as conn:
+            total = conn.execute(
+                "SELECT COUNT(*) FROM (" + _JOINED + clause + ")", args
+            ).fetchone()[0]
+            rows = conn.execute(_JOINED + clause + order, [*args, limit, offset]).fetchall()
+        return FindingPage(int(total), [_finding(r) for r in rows])
+
+    def finding(self, finding_id: int) -> StoredFinding:
+        with self.connect() as conn:
+            row = conn.execute(_JOINED + " WHERE f.id = ?", (finding_id,)).fetchone()
+        if row is None:
+            raise LookupError(f"no audit finding {finding_id} in {self.path}")
+        return _finding(row)
+
+    def counts(self, run_id: int) -> dict[str, dict[str, int]]:
+        """Per kind: total findings and how many have each verdict (and none)."""
+        with self.connect() as conn:
+            rows = conn.execute(
+                "SELECT kind, COALESCE(verdict, 'unreviewed') AS v, COUNT(*) AS n FROM ("
+                + _JOINED
+                + " WHERE f.run_id = ?) GROUP BY kind, v",
+                (run_id,),
+            ).fetchall()
+        out: dict[str, dict[str, int]] = {}
+        for r in rows:
+            entry = out.setdefault(
+                r["kind"], {"total": 0, "unreviewed": 0, **dict.fromkeys(VERDICTS, 0)}
+            )
+            entry[r["v"]] = int(r["n"])
+            entry["total"] += int(r["n"])
+        return out
+
+    # --- reviews ---
+
+    def review(self, finding_ids: Sequence[int], verdict: str | None, reviewer: str = "") -> int:
+        """Set (or with None clear) the verdict of these findings; returns how many were found."""
+        if verdict is not None and verdict not in VERDICTS:
+            raise ConfigError(f"must be one of {', '.join(VERDICTS)}, got {verdict!r}", "verdict")
+        ids = [int(i) for i in finding_ids]
+        if not ids:
+            return 0
+        stamp = now_utc()
+        with self.connect() as conn:
+            rows = conn.execute(
+                "SELECT recording, COALESCE(row, -1) AS row, kind, subject, camera "
+                f"FROM audit_finding WHERE id IN ({', '.join('?' * len(ids))})",
+                ids,
+            ).fetchall()
+            keys = [(r["recording"], r["row"], r["kind"], r["subject"], r["camera"]) for r in rows]
+            if verdict is None:
+                conn.executemany(
+                    "DELETE FROM audit_review WHERE recording = ? AND row = ? AND kind = ? "
+                    "AND subject = ? AND camera = ?",
+                    keys,
+                )
+            else:
+                conn.executemany(
+                    "INSERT INTO audit_review (recording, row, kind, subject, camera, verdict, "
+                    "reviewed_at, reviewer) VALUES (?, ?, ?, ?, ?, ?, ?, ?) "
+                    "ON CONFLICT (recording, row, kind, subject, camera) DO UPDATE SET "
+                    "verdict = excluded.verdict, reviewed_at = excluded.reviewed_at, "
+                    "reviewer = excluded.reviewer",
+                    [(*k, verdict, stamp, reviewer) for k in keys],
+                )
+        return len(keys)
+
+    # --- exclusions ---
+
+    def excluded_rows(self, recording: str, rule: ExclusionRule) -> list[int]:
+        """Index rows of one recording (file name) that `rule` leaves out of training."""
+        rule.validate()
+        kinds = list(rule.kinds)
+        kind_clause = f" AND kind IN ({', '.join('?' * len(kinds))})" if kinds else ""
+        bad = ["bad_label", "unsure"] if rule.include_unsure else ["bad_label"]
+        with self.connect() as conn:
+            reviewed = conn.execute(
+                "SELECT DISTINCT row FROM audit_review WHERE recording = ? AND row >= 0 "
+                f"AND verdict IN ({', '.join('?' * len(bad))})" + kind_clause,
+                [recording, *bad, *kinds],
+            ).fetchall()
+            rows = {int(r["row"]) for r in reviewed}
+            if rule.mode == "score":
+                latest = conn.execute(
+                    "SELECT MAX(id) FROM audit_run WHERE recording = ?", (recording,)
+                ).fetchone()[0]
+                if latest is not None:
+                    scored = conn.execute(
+                        "SELECT DISTINCT row FROM ("
+                        + _JOINED
+                        + " WHERE f.run_id = ? AND f.row IS NOT NULL AND f.score >= ? "
+                        "AND (r.verdict IS NULL OR r.verdict != 'fine')"
+                        + kind_clause.replace("kind", "f.kind")
+                        + ")",
+                        [latest, rule.min_score, *kinds],
+                    ).fetchall()
+                    rows |= {int(r["row"]) for r in scored}
+        return sorted(rows)
+
+
+def _run(row: sqlite3.Row) -> RunRecord:
+    return RunRecord(
+        id=int(row["id"]),
+        recording=row["recording"],
+        recording_path=row["recording_path"],
+        started_at=row["started_at"],
+        finished_at=row["finished_at"],
+        checkpoints=json.loads(row["checkpoints"]),
+        config=json.loads(row["config"]),
+        summary=json.loads(row["summary"]),
+    )
+
+
+def _finding(row: sqlite3.Row) -> StoredFinding:
+    return StoredFinding(
+        id=int(row["id"]),
+        run_id=int(row["run_id"]),
+        recording=row["recording"],
+        kind=row["kind"],
+        score=float(row["score"]),
+        explanation=row["explanation"],
+        row=row["row"],
+        frame=row["frame"],
+        camera=row["camera"],
+        peer=row["peer"],
+        t_ns=row["t_ns"],
+        subject=row["subject"],
+        data=json.loads(row["data"]),
+        verdict=row["verdict"],
+        reviewed_at=row["reviewed_at"],
+    )
+
+
+def jsonable(value: Any) -> Any:
+    """Plain JSON values: numpy scalars and arrays unwrapped, NaN and infinities as None (browsers
+    reject NaN in JSON), paths and other objects as strings."""
+    if isinstance(value, dict):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, list | tuple | np.ndarray):
+        return [jsonable(v) for v in value]
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if value is None or isinstance(value, bool | int | str):
+        return value
+    return str(value)
+
+
+def _dumps(value: Any) -> str:
+    return json.dumps(jsonable(value), allow_nan=False)

@@ -1,0 +1,620 @@
+"""Audits: the pure functions on synthetic tables with known faults (predictions are the truth plus
+noise, never a trained model, so these test the audit logic), the store, exclusion lists, and the
+CLI on small recordings."""
+
+from __future__ import annotations
+
+import sqlite3
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pandas as pd
+import pytest
+
+from ledpretext.audit import datafaults, leds, mocap, projection
+from ledpretext.audit.exclusions import format_exclusion_list, write_exclusion_list
+from ledpretext.audit.findings import KINDS, Finding
+from ledpretext.audit.labelnoise import auc, label_error_posterior, logit
+from ledpretext.audit.predictions import aligned, assign_models
+from ledpretext.audit.run import AuditConfig, audit_index
+from ledpretext.audit.store import AuditStore, ExclusionRule
+from ledpretext.data import read_exclusions
+from ledpretext.errors import ConfigError
+from ledpretext.robots import ROBOMASTER_CAMERA
+
+LEDS = ("bf", "bb", "tl", "tr")
+T0 = 1_700_000_000_000_000_000
+CAM = ROBOMASTER_CAMERA.scaled(160, 90)
+
+
+# ============================================================================================
+# A synthetic recording as tables: two robots filming each other, LED messages with faults
+# ============================================================================================
+
+
+@dataclass
+class Table:
+    index: pd.DataFrame
+    true_events: dict[str, tuple[np.ndarray, np.ndarray]]
+    events: dict[str, tuple[np.ndarray, np.ndarray]]  # as recorded: delayed, flipped
+    flipped: dict[str, np.ndarray]  # per robot (K, n)
+    truth: np.ndarray  # (rows, n) true LED states at each frame
+
+
+def led_events(
+    rng: np.random.Generator, minutes: float, period_s: float, jitter_s: float, phase_s: float
+) -> tuple[np.ndarray, np.ndarray]:
+    n = int(minutes * 60 / period_s) + 1
+    t = T0 + ((np.arange(n) * period_s + phase_s) * 1e9).astype(np.int64)
+    t[1:] += (rng.uniform(-jitter_s, jitter_s, n - 1) * 1e9).astype(np.int64)
+    t[0] = T0 - 1_000_000_000  # the first state holds from before the first frame
+    return t, rng.random((n, len(LEDS))) < 0.5
+
+
+def synthetic_table(
+    minutes: float = 10.0,
+    *,
+    fps: float = 3.0,
+    period_s: float = 5.0,
+    jitter_s: float = 1.5,
+    delay_s: float = 0.0,
+    flip: float = 0.0,
+    visible_share: float = 0.7,
+    seed: int = 0,
+) -> Table:
+    rng = np.random.default_rng(seed)
+    robots = ("RM1", "RM2")
+    true_events, events, flipped = {}, {}, {}
+    for r, rid in enumerate(robots):
+        t, states = led_events(rng, minutes, period_s, jitter_s, r * period_s / 2)
+        true_events[rid] = (t, states)
+        mask = rng.random(states.shape) < flip
+        flipped[rid] = mask
+        events[rid] = (t + int(delay_s * 1e9), states ^ mask)
+    blocks = []
+    for r, cam in enumerate(robots):
+        peer = robots[1 - r]
+        n = int(minutes * 60 * fps)
+        t = T0 + 51_300_000 + r * 173_700_000 + (np.arange(n) * 1e9 / fps).astype(np.int64)
+        visible = rng.random(n) < visible_share
+        block = {"t_ns": t, "camera": cam, "peer": peer, "visible": visible}
+        block["u"] = np.where(visible, rng.uniform(10, 150, n), 200.0)
+        block["v"] = np.where(visible, rng.uniform(20, 70, n), 45.0)
+        block["depth"] = rng.uniform(0.5, 3.0, n)
+        block["psi"] = rng.uniform(-np.pi, np.pi, n)
+        labels = leds.labels_at(t, events[peer])
+        for j, name in enumerate(LEDS):
+            block[f"led_{name}"] = labels[:, j]
+            block[f"facing_{name}"] = visible & (rng.random(n) < 0.6)
+        blocks.append(pd.DataFrame(block))
+    index = pd.concat(blocks).sort_values(["t_ns", "camera"], ignore_index=True)
+    index["row"] = np.arange(len(index))
+    index["frame"] = np.arange(len(index))
+    for column in ("cam_pose_held", "peer_pose_held"):
+        index[column] = False
+    truth = np.zeros((len(index), len(LEDS)), np.int8)
+    for rid in robots:
+        sel = (index["peer"] == rid).to_numpy()
+        truth[sel] = leds.labels_at(index["t_ns"].to_numpy()[sel], true_events[rid])
+    return Table(index, true_events, events, flipped, truth)
+
+
+def noisy_predictions(
+    table: Table, rng: np.random.Generator, spread: float = 1.5, mean: float = 2.5
+) -> pd.DataFrame:
+    """The model sees the true LED states, with logit noise."""
+    index = table.index
+    out = pd.DataFrame({"row": index["row"], "held_out": True})
+    for j, name in enumerate(LEDS):
+        z = np.where(table.truth[:, j] == 1, mean, -mean) + rng.normal(0, spread, len(index))
+        out[f"led_{name}_prob"] = 1 / (1 + np.exp(-z))
+    return out
+
+
+def flipped_visible(table: Table) -> set[tuple[int, str]]:
+    """(row, LED) whose label is wrong because of a flip, where the LED faces the camera."""
+    index = table.index
+    lone = leds.lone_visible(index)
+    out = set()
+    for j, name in enumerate(LEDS):
+        label = index[f"led_{name}"].to_numpy()
+        wrong = (label >= 0) & (label != table.truth[:, j])
+        flipped = np.zeros(len(index), bool)  # the message in force has this LED inverted
+        for rid, (t, _) in table.events.items():
+            sel = (index["peer"] == rid).to_numpy()
+            k = np.searchsorted(t, index["t_ns"].to_numpy()[sel], side="right") - 1
+            flipped[np.flatnonzero(sel)] = table.flipped[rid][np.maximum(k, 0), j]
+        use = wrong & flipped & lone & index[f"facing_{name}"].to_numpy()
+        out |= {(int(r), name) for r in index["row"].to_numpy()[use]}
+    return out
+
+
+# ============================================================================================
+# Label noise
+# ============================================================================================
+
+
+def test_posterior_finds_flipped_units_and_their_count() -> None:
+    rng = np.random.default_rng(1)
+    n = 400
+    true = rng.random(n) < 0.5
+    wrong = rng.random(n) < 0.06
+    given = (true ^ wrong).astype(int)
+    units = np.repeat(np.arange(n), 4)  # four samples per unit
+    scores = np.repeat(np.where(true, 2.5, -2.5), 4) + rng.normal(0, 1.5, 4 * n)
+    fit = label_error_posterior(np.repeat(given, 4), scores, units)
+    assert fit is not None
+    assert fit.flagged[wrong].mean() >= 0.9 and (~wrong[fit.flagged]).mean() <= 0.05
+    assert fit.expected_errors == pytest.approx(wrong.sum(), rel=0.2)
+    assert fit.separation > 2.5
+    # One sample per unit carries less evidence: the same noise flags fewer units correctly.
+    single = label_error_posterior(given, scores[::4])
+    assert single is not None and single.flagged[wrong].mean() < fit.flagged[wrong].mean()
+
+
+def test_posterior_refuses_a_model_that_does_not_see_the_label() -> None:
+    rng = np.random.default_rng(2)
+    labels = rng.random(200) < 0.5
+    backwards = np.where(labels, -1.0, 1.0) + rng.normal(0, 0.3, 200)
+    assert label_error_posterior(labels.astype(int), backwards) is None
+    assert label_error_posterior(np.ones(20, int), np.zeros(20)) is None  # one class only
+    with pytest.raises(ValueError, match="unit's label"):
+        label_error_posterior(np.array([0, 1]), np.zeros(2), np.array([7, 7]))
+
+
+def test_auc_and_logit() -> None:
+    assert auc(np.array([0.1, 0.4, 0.35, 0.8]), np.array([0, 0, 1, 1])) == pytest.approx(0.75)
+    assert auc(np.array([1.0, 1.0]), np.array([0, 1])) == pytest.approx(0.5)
+    assert np.isnan(auc(np.array([1.0]), np.array([1])))
+    assert logit(np.array([0.5]))[0] == 0.0 and np.isfinite(logit(np.array([0.0, 1.0]))).all()
+
+
+# ============================================================================================
+# LED audits
+# ============================================================================================
+
+
+def test_clock_offset_is_found_within_the_tolerance() -> None:
+    table = synthetic_table(delay_s=0.3, seed=3)
+    pred = noisy_predictions(table, np.random.default_rng(0))
+    estimates = leds.estimate_clock_offsets(table.index, pred, table.events, LEDS)
+    assert {(e.camera, e.peer) for e in estimates} == {("RM1", "RM2"), ("RM2", "RM1")}
+    for e in estimates:
+        assert e.significant and abs(e.offset_ms - 300) <= 25, e.describe()
+        assert e.ci_ms[0] <= e.offset_ms <= e.ci_ms[1] and e.confidence > 0.7
+    assert len(leds.clock_offset_findings(estimates)) == 2
+
+
+def test_no_offset_is_reported_without_a_delay() -> None:
+    table = synthetic_table(seed=4)
+    pred = noisy_predictions(table, np.random.default_rng(1))
+    estimates = leds.estimate_clock_offsets(table.index, pred, table.events, LEDS)
+    assert all(not e.significant and abs(e.offset_ms) < 40 for e in estimates)
+    assert leds.clock_offset_findings(estimates) == []
+    assert leds.stale_label_findings(table.index, table.events, LEDS, estimates) == []
+
+
+def test_led_changes_locked_to_the_frames_give_a_flat_top_but_right_stale_labels() -> None:
+    # 5 s = 15 frames at 3 Hz and no jitter: every change sits at the same phase to the frames.
+    table = synthetic_table(delay_s=0.3, jitter_s=0.0, seed=5)
+    pred = noisy_predictions(table, np.random.default_rng(2), spread=0.5)
+    estimates = leds.estimate_clock_offsets(table.index, pred, table.events, LEDS)
+    for e in estimates:
+        assert e.resolution_ms > 100 and e.confidence < 0.5, e.describe()
+        assert e.offset_ms - e.resolution_ms <= 300 <= e.offset_ms + e.resolution_ms
+    stale = leds.stale_label_findings(table.index, table.events, LEDS, estimates)
+    index = table.index
+    wrong = {
+        (int(index["row"].iloc[i]), LEDS[j])
+        for i, j in zip(*np.nonzero((index[[f"led_{k}" for k in LEDS]].to_numpy() >= 0)
+                                    & (index[[f"led_{k}" for k in LEDS]].to_numpy() != table.truth)),
+                        strict=True)
+    }  # fmt: skip
+    found = {(f.row, f.subject) for f in stale}
+    assert found and found == wrong and all(f.score > 0.8 for f in stale)
+
+
+def test_flipped_labels_are_found_and_stale_ones_left_to_the_offset() -> None:
+    table = synthetic_table(delay_s=0.3, flip=0.05, seed=6)
+    pred = noisy_predictions(table, np.random.default_rng(3))
+    estimates = leds.estimate_clock_offsets(table.index, pred, table.events, LEDS)
+    stale = leds.stale_label_findings(table.index, table.events, LEDS, estimates)
+    explained = {(int(f.row), str(f.subject)) for f in stale}
+    findings, stats = leds.led_label_findings(table.index, pred, LEDS, table.events, explained)
+    found = {(f.row, f.subject) for f in findings}
+    truth = flipped_visible(table)
+    recall = len(found & truth) / len(truth)
+    precision = len(found & truth) / len(found)
+    assert recall >= 0.9 and precision >= 0.9, (recall, precision)
+    assert not found & explained
+    assert {s.led for s in stats} == set(LEDS) and all(s.separation > 2 for s in stats)
+    assert all(0 <= f.score <= 1 and "LED message" in f.explanation for f in findings)
+
+
+def test_led_audit_without_message_ids_judges_rows_and_leaves_a_blind_model_alone() -> None:
+    table = synthetic_table(minutes=4, flip=0.05, seed=7)
+    pred = noisy_predictions(table, np.random.default_rng(4), spread=0.5)
+    findings, _ = leds.led_label_findings(table.index, pred, LEDS)  # no events: rows are units
+    truth = flipped_visible(table)
+    found = {(f.row, f.subject) for f in findings}
+    assert len(found & truth) / len(truth) >= 0.9 and len(found & truth) / len(found) >= 0.9
+    blind = pred.copy()
+    for name in LEDS:
+        blind[f"led_{name}_prob"] = 0.5 + np.random.default_rng(5).normal(0, 0.01, len(pred))
+    findings, stats = leds.led_label_findings(table.index, blind, LEDS, table.events)
+    assert len(findings) <= 3 and all(s.flagged_rows <= 3 for s in stats)
+
+
+def test_clean_labels_give_almost_no_led_findings() -> None:
+    table = synthetic_table(seed=8)
+    pred = noisy_predictions(table, np.random.default_rng(6))
+    findings, _ = leds.led_label_findings(table.index, pred, LEDS, table.events)
+    assert len(findings) <= 5
+
+
+# ============================================================================================
+# Mocap audits
+# ============================================================================================
+
+
+def mocap_track(seconds: float = 20.0, hz: float = 50.0) -> tuple[np.ndarray, ...]:
+    t = T0 + (np.arange(int(seconds * hz)) * 1e9 / hz).astype(np.int64)
+    x = 0.3 * (t - T0) * 1e-9  # 0.3 m/s
+    pos = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    quat = np.tile([0.0, 0.0, 0.0, 1.0], (len(t), 1))
+    return t, pos, quat
+
+
+def frame_index(seconds: float = 20.0, fps: float = 3.0) -> pd.DataFrame:
+    t = T0 + 100_000_000 + (np.arange(int(seconds * fps)) * 1e9 / fps).astype(np.int64)
+    n = len(t)
+    return pd.DataFrame(
+        {
+            "row": np.arange(n),
+            "frame": np.arange(n),
+            "t_ns": t,
+            "camera": "RM1",
+            "peer": "RM2",
+            "cam_pose_held": False,
+            "peer_pose_held": False,
+        }
+    )
+
+
+def test_mocap_gap_jump_and_held_pose_are_found() -> None:
+    index = frame_index()
+    t, pos, quat = mocap_track()
+    keep = ~((t >= T0 + 5_000_000_000) & (t < T0 + 7_000_000_000))  # a 2 s dropout of RM2
+    spike = pos.copy()
+    spike[600] += [0.5, 0.0, 0.0]  # one sample 0.5 m off at 12 s: two jumps of 25 m/s
+    poses = {"RM1": (t, pos, quat), "RM2": (t[keep], spike[keep], quat[keep])}
+    early = t < T0 + 19_500_000_000  # RM1's mocap ends before the last frame: its pose is held
+    poses["RM1"] = (t[early], pos[early], quat[early])
+    index["cam_pose_held"] = index["t_ns"] > t[early].max()
+    findings = mocap.mocap_findings(index, poses, 1 / 3)
+    by_kind: dict[str, list[Finding]] = {}
+    for f in findings:
+        by_kind.setdefault(f.kind, []).append(f)
+    gap_rows = {f.row for f in by_kind["mocap_gap"]}
+    times = index.set_index("row")["t_ns"]
+    assert gap_rows == {r for r, tt in times.items() if T0 + 4.98e9 < tt < T0 + 7e9}
+    assert all(f.subject == "RM2" and f.score == pytest.approx(1 - (1 / 3) / 2.02, abs=0.01)
+               for f in by_kind["mocap_gap"])  # fmt: skip
+    jumps = by_kind["mocap_jump"]
+    assert jumps and all(abs(int(times[f.row]) - (T0 + 12e9)) < 0.4e9 for f in jumps)
+    assert all(f.data["speed_m_s"] > 20 and "m/s" in f.explanation for f in jumps)
+    held = by_kind["mocap_held"]
+    assert [f.row for f in held] == index["row"][index["cam_pose_held"]].tolist()
+    assert held[0].subject == "RM1" and "after the last" in held[0].explanation
+
+
+def test_clean_mocap_gives_no_findings() -> None:
+    t, pos, quat = mocap_track(22.0)
+    rng = np.random.default_rng(0)
+    noisy = pos + rng.normal(0, 1e-4, pos.shape)
+    findings = mocap.mocap_findings(
+        frame_index(), {"RM1": (t, noisy, quat), "RM2": (t, noisy, quat)}, 1 / 3
+    )
+    assert findings == []
+
+
+# ============================================================================================
+# Projection audits
+# ============================================================================================
+
+
+def presence_table(n: int = 1500, seed: int = 0) -> tuple[pd.DataFrame, pd.DataFrame, np.ndarray]:
+    """Frames with the peer in view or not, a model that sees it, and 3% of views mislabelled."""
+    rng = np.random.default_rng(seed)
+    truly = rng.random(n) < 0.6
+    wrong = rng.random(n) < 0.03
+    index = frame_index(n / 3.0)
+    index["visible"] = truly ^ wrong
+    index["u"] = np.where(index["visible"], rng.uniform(20, 140, n), 190.0)
+    index["v"] = rng.uniform(20, 70, n)
+    index["depth"] = rng.uniform(0.6, 3.0, n)
+    z = np.where(truly, 0.0, -3.0) + rng.normal(0, 0.6, n)
+    pred = pd.DataFrame(
+        {"row": index["row"], "p_peak": 1 / (1 + np.exp(-z)), "u_pred": index["u"] + 1.0}
+    )
+    pred["v_pred"] = index["v"] - 1.0
+    return index, pred, wrong
+
+
+def test_projection_faults_both_ways() -> None:
+    index, pred, wrong = presence_table()
+    findings, stats, sees = projection.projection_findings(index, pred)
+    found = {f.row for f in findings}
+    truth = set(index["row"][wrong])
+    assert len(found & truth) / len(truth) >= 0.85 and len(found & truth) / len(found) >= 0.8
+    kinds = {f.kind for f in findings}
+    assert kinds == {"projected_inside", "projected_outside"} and stats.auc > 0.9
+    assert np.nanmean(sees[index["visible"].to_numpy() & ~wrong]) > 0.9
+
+
+def test_projection_audit_is_skipped_for_a_model_that_cannot_tell() -> None:
+    index, pred, _ = presence_table(seed=1)
+    pred["p_peak"] = np.random.default_rng(0).uniform(0.1, 0.2, len(pred))
+    findings, stats, _ = projection.projection_findings(index, pred)
+    assert findings == [] and "AUC" in stats.note
+
+
+def calibration_case(offset: tuple[float, float], depth_term: tuple[float, float], seed: int = 0):
+    rng = np.random.default_rng(seed)
+    n = 600
+    index = frame_index(n / 3.0)
+    index["visible"] = True
+    index["u"] = rng.uniform(10, 150, n)
+    index["v"] = rng.uniform(20, 70, n)
+    index["depth"] = rng.uniform(0.5, 3.0, n)
+    pred = pd.DataFrame({"row": index["row"]})
+    for axis, c, k in (("u", offset[0], depth_term[0]), ("v", offset[1], depth_term[1])):
+        noise = rng.normal(0, 3.0, n) + (rng.random(n) < 0.03) * rng.normal(0, 60, n)
+        pred[f"{axis}_pred"] = index[axis] + c + k / index["depth"] + noise
+    return index, pred
+
+
+def test_a_constant_offset_is_a_calibration_finding() -> None:
+    index, pred = calibration_case((-6.0, 4.0), (3.0, -5.0))
+    findings, summary = projection.calibration_findings(
+        index, pred, np.ones(len(index)), {"RM1": 160}
+    )
+    assert len(findings) == 1 and findings[0].kind == "calibration"
+    cu, cv = summary["RM1"]["offset_px"]
+    assert cu == pytest.approx(-6.0, abs=1.0) and cv == pytest.approx(4.0, abs=1.0)
+    assert summary["RM1"]["depth_term"][1] == pytest.approx(-5.0, abs=1.5)
+    assert "RM1's calibration" in findings[0].explanation and findings[0].score > 0.9
+
+
+def test_an_offset_that_falls_with_distance_is_the_model_not_the_calibration() -> None:
+    index, pred = calibration_case((0.0, 0.0), (6.0, -8.0), seed=1)
+    findings, summary = projection.calibration_findings(
+        index, pred, np.ones(len(index)), {"RM1": 160}
+    )
+    assert findings == [] and not summary["RM1"]["significant"]
+
+
+# ============================================================================================
+# Data audits
+# ============================================================================================
+
+
+def test_longest_increasing_names_the_misplaced_frames() -> None:
+    keep = datafaults.longest_increasing(np.array([1, 2, 3, 10, 4, 5, 6], float))
+    assert keep.tolist() == [True, True, True, False, True, True, True]
+    assert datafaults.longest_increasing(np.array([], float)).tolist() == []
+
+
+def test_image_problems() -> None:
+    ok, jpeg = cv2.imencode(".jpg", np.zeros((90, 160, 3), np.uint8))
+    good = jpeg.tobytes()
+    assert datafaults.image_problem(good, CAM) is None
+    assert "cut off" in datafaults.image_problem(good[: len(good) // 2], CAM)
+    assert "not JPEG" in datafaults.image_problem(b"GIF89a....", CAM)
+    assert "does not decode" in datafaults.image_problem(
+        b"\xff\xd8" + b"\x00" * 50 + b"\xff\xd9", CAM
+    )
+    small = cv2.imencode(".jpg", np.zeros((36, 64, 3), np.uint8))[1].tobytes()
+    assert "calibration says 160x90" in datafaults.image_problem(small, CAM)
+
+
+def test_duplicated_and_out_of_order_frames(tmp_path: Path) -> None:
+    from ledpretext.recording import Recording, RecordingWriter
+    from ledpretext.robots import robomaster_s1
+
+    robots = [robomaster_s1("RM1"), robomaster_s1("RM2")]
+    jpeg = cv2.imencode(".jpg", np.full((90, 160, 3), 80, np.uint8))[1].tobytes()
+    path = tmp_path / "disorder.mcap"
+    frame_times = [T0 + k * 333_000_000 for k in range(8)]
+    written = frame_times[:3] + [frame_times[5]] + frame_times[3:5] + frame_times[6:]
+    written.append(frame_times[7])  # a repeated timestamp
+    with RecordingWriter(path, robots, {"RM1": CAM}) as w:
+        for rid in ("RM1", "RM2"):
+            for k in range(-1, 60):
+                w.write_pose(
+                    rid, T0 + k * 50_000_000, (0.0 if rid == "RM1" else 2.0, 0, 0), (0, 0, 0, 1)
+                )
+        for t in written:
+            w.write_image("RM1", t, jpeg)
+    with Recording.open(path) as rec:
+        findings = datafaults.timestamp_findings(rec.index)
+        index = rec.index
+    kinds = {f.kind: f for f in findings}
+    assert set(kinds) == {"duplicate_timestamp", "out_of_order"}
+    late = [f for f in findings if f.kind == "out_of_order"]
+    assert [int(index.loc[f.row, "t_ns"]) for f in late] == [frame_times[5]]
+    assert kinds["duplicate_timestamp"].t_ns == frame_times[7]
+
+
+def test_stream_duplicates() -> None:
+    t = np.array([1, 2, 2, 3], np.int64)
+    found = datafaults.stream_timestamp_findings({"RM1": t}, {"RM2": np.arange(3)})
+    assert len(found) == 1 and found[0].subject == "pose RM1" and found[0].row is None
+
+
+# ============================================================================================
+# The whole audit, the store and exclusion lists
+# ============================================================================================
+
+
+def test_audit_index_runs_every_audit_and_counts_them() -> None:
+    table = synthetic_table(minutes=4, delay_s=0.3, flip=0.05, seed=9)
+    index = table.index
+    index["jpeg_offset"] = np.arange(len(index)) * 1000
+    index["jpeg_length"] = 1000
+    index["chunk_offset"] = index["chunk_jpeg_offset"] = -1
+    pred = noisy_predictions(table, np.random.default_rng(7))
+    t, pos, quat = mocap_track(250.0)
+    result = audit_index(
+        index,
+        led_names=LEDS,
+        led_events=table.events,
+        poses={"RM1": (t, pos * 0, quat), "RM2": (t, pos * 0, quat)},
+        cameras={"RM1": CAM, "RM2": CAM},
+        predictions=pred,
+    )
+    counts = result.counts()
+    assert counts["led_label"] > 0 and counts["led_lag"] > 0 and counts["clock_offset"] == 2
+    assert "mocap_gap" not in counts and result.summary["counts"] == counts
+    assert "images not decoded" in result.summary["notes"]
+    assert {o["camera"] for o in result.summary["clock_offsets"]} == {"RM1", "RM2"}
+    assert all(f.kind in KINDS for f in result.findings)
+
+
+def sample_findings() -> list[Finding]:
+    return [
+        Finding("led_label", 0.9, "bf wrong", row=3, frame=3, camera="RM1", peer="RM2",
+                t_ns=T0, subject="bf"),
+        Finding("led_label", 0.4, "tl unsure", row=5, frame=5, camera="RM1", peer="RM2",
+                t_ns=T0 + 1, subject="tl"),
+        Finding("mocap_gap", 0.7, "gap", row=5, frame=5, camera="RM1", peer="RM2",
+                t_ns=T0 + 1, subject="RM2", data={"gap_s": float("nan")}),
+        Finding("clock_offset", 0.95, "lag", camera="RM1", peer="RM2"),
+    ]  # fmt: skip
+
+
+def test_store_runs_findings_reviews_and_exclusions(tmp_path: Path) -> None:
+    store = AuditStore(tmp_path / "runs" / "ledpretext.sqlite")
+    rec = tmp_path / "a.mcap"
+    rec.write_bytes(b"")
+    first = store.save_run(rec, sample_findings(), started_at="2024-01-01T00:00:00Z")
+    page = store.findings(first)
+    assert page.total == 4 and [f.score for f in page.findings] == [0.95, 0.9, 0.7, 0.4]
+    assert page.findings[2].data == {"gap_s": None}  # NaN stored as null (browsers reject NaN)
+    by_kind = store.findings(first, kinds=["led_label"], min_score=0.5)
+    assert [f.subject for f in by_kind.findings] == ["bf"]
+    ids = {f.explanation: f.id for f in page.findings}
+    assert store.review([ids["bf wrong"], ids["gap"]], "bad_label", reviewer="me") == 2
+    assert store.review([ids["tl unsure"]], "fine") == 1
+    reviewed = store.finding(ids["bf wrong"])
+    assert reviewed.verdict == "bad_label" and reviewed.reviewed_at.endswith("Z")
+    counts = store.counts(first)
+    assert counts["led_label"] == {"total": 2, "unreviewed": 0, "bad_label": 1, "fine": 1,
+                                   "unsure": 0}  # fmt: skip
+    assert store.findings(first, verdict="unreviewed").total == 1  # the clock offset
+    # Running the audit again keeps the reviews (they belong to the finding, not the run).
+    second = store.save_run(rec, sample_findings(), started_at="2024-01-02T00:00:00Z")
+    assert store.latest_run(rec).id == second and [r.id for r in store.runs("a.mcap")] == [
+        second,
+        first,
+    ]
+    again = {f.explanation: f for f in store.findings(second).findings}
+    assert again["bf wrong"].verdict == "bad_label" and again["tl unsure"].verdict == "fine"
+    assert store.excluded_rows("a.mcap", ExclusionRule("reviewed")) == [3, 5]
+    assert store.excluded_rows("a.mcap", ExclusionRule("reviewed", kinds=("led_label",))) == [3]
+    # By score: 0.9 and 0.7 pass 0.5; the 'fine' one (0.4) would not pass anyway.
+    assert store.excluded_rows("a.mcap", ExclusionRule("score", 0.5)) == [3, 5]
+    store.review([again["gap"].id], None)  # cleared
+    store.review([again["bf wrong"].id], "fine")
+    assert store.excluded_rows("a.mcap", ExclusionRule("score", 0.5)) == [5]
+    assert store.excluded_rows("a.mcap", ExclusionRule("reviewed")) == []
+    with pytest.raises(ConfigError, match="verdict"):
+        store.review([1], "wrong")
+    with pytest.raises(ConfigError, match="kinds"):
+        store.excluded_rows("a.mcap", ExclusionRule("score", kinds=("nope",)))
+    with sqlite3.connect(store.path) as conn:
+        assert conn.execute("PRAGMA journal_mode").fetchone()[0] == "wal"
+        tables = {r[0] for r in conn.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    assert {t for t in tables if not t.startswith("sqlite")} == {
+        "audit_meta", "audit_run", "audit_finding", "audit_review"
+    }  # fmt: skip
+
+
+def test_store_shares_the_file_with_other_tables(tmp_path: Path) -> None:
+    path = tmp_path / "ledpretext.sqlite"
+    with sqlite3.connect(path) as conn:  # as the job store (issue 5) would have made it
+        conn.execute("CREATE TABLE job (id INTEGER PRIMARY KEY, state TEXT)")
+        conn.execute("INSERT INTO job (state) VALUES ('running')")
+    store = AuditStore(path)
+    store.save_run(tmp_path / "x.mcap", sample_findings()[:1], started_at="t")
+    with sqlite3.connect(path) as conn:
+        assert conn.execute("SELECT state FROM job").fetchone()[0] == "running"
+
+
+def test_exclusion_list_round_trips_through_the_training_reader(tmp_path: Path) -> None:
+    text = format_exclusion_list([("/data/a.mcap", 5), ("a.mcap", 3), ("a.mcap", 5)], ["why"])
+    assert text.splitlines() == ["# why", "recording,row", "a.mcap,3", "a.mcap,5"]
+    path = write_exclusion_list(tmp_path / "sub" / "ex.csv", [("a.mcap", 7)], ["one", "two"])
+    assert read_exclusions(path) == {("a.mcap", 7)}
+    with pytest.raises(ValueError, match="cannot be written"):
+        format_exclusion_list([("a,b.mcap", 1)])
+
+
+def test_model_assignment_prefers_held_out_models() -> None:
+    trained = [np.array([True, True, False, False]), np.array([False, True, True, False])]
+    model, held = assign_models(trained)
+    assert model.tolist() == [1, 0, 0, 0] and held.tolist() == [True, False, True, True]
+    pred = pd.DataFrame({"row": [2, 0], "x": [1.0, 2.0], "held_out": [True, False]})
+    index = pd.DataFrame({"row": [0, 1, 2]})
+    assert np.allclose(aligned(pred, index, "x"), [2.0, np.nan, 1.0], equal_nan=True)
+    assert aligned(pred, index, "held_out").tolist() == [False, False, True]
+
+
+def test_audit_config_names_bad_fields() -> None:
+    with pytest.raises(ConfigError, match="offset_step_ms"):
+        AuditConfig(offset_step_ms=0).validate()
+    with pytest.raises(ConfigError, match="checkpoint"):
+        AuditConfig(checkpoint=(Path("/nonexistent.safetensors"),)).validate()
+
+
+# ============================================================================================
+# The command line: audit, export, train --exclude
+# ============================================================================================
+
+
+def test_cli_audit_then_export_then_train_takes_the_list(
+    recording_factory, tmp_path: Path, capsys, monkeypatch
+) -> None:
+    import ledpretext.train as train_module
+    from ledpretext.cli import main
+
+    written = recording_factory("cli.mcap")  # its first and last frames have held poses
+    store = tmp_path / "runs" / "ledpretext.sqlite"
+    assert main(["audit", str(written.path), "--store", str(store), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "mocap_held" in out and "no checkpoint" in out and f"run 1 in {store}" in out
+    audit_store = AuditStore(store)
+    run = audit_store.latest_run(written.path)
+    page = audit_store.findings(run.id, kinds=["mocap_held"])
+    assert page.total >= 2 and run.recording == "cli.mcap"
+    audit_store.review([page.findings[0].id], "bad_label")
+
+    listed = tmp_path / "exclude.csv"
+    assert (
+        main(["audit-export", str(written.path), "--out", str(listed), "--store", str(store)]) == 0
+    )
+    assert read_exclusions(listed) == {("cli.mcap", page.findings[0].row)}
+    by_score = tmp_path / "by_score.csv"
+    args = ["audit-export", "cli.mcap", "--out", str(by_score), "--store", str(store)]
+    assert main([*args, "--mode", "score", "--min-score", "0"]) == 0
+    assert {r for _, r in read_exclusions(by_score)} == {f.row for f in page.findings}
+    assert main([*args, "--store", str(tmp_path / "none.sqlite")]) == 2
+
+    seen = {}
+    monkeypatch.setattr(train_module, "train", lambda config: seen.setdefault("c", config))
+    code = main(["train", "--data.recordings", str(written.path), "--exclude", str(listed)])
+    assert code == 0 and seen["c"].data.exclude == listed
+    assert "exclusion list" in capsys.readouterr().out
+    assert main(["audit", str(tmp_path / "missing.mcap"), "--store", str(store)]) == 2
