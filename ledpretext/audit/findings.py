@@ -38,14 +38,14 @@ KINDS: dict[str, Kind] = {
             LED_LABEL,
             "leds",
             "the model confidently sees this visible, camera-facing LED in the other state",
-            "the model's probability of the other state (above that LED's confident-learning "
-            "threshold)",
+            "posterior probability that the label of this LED message is wrong, from the "
+            "model's scores on that LED's on- and off-labelled messages",
         ),
         Kind(
             LED_LAG,
             "leds",
             "the LED label is stale: it changes only after the measured clock offset",
-            "confidence of the clock-offset estimate",
+            "share of the offsets the data cannot tell apart at which the label is stale",
         ),
         Kind(
             CLOCK_OFFSET,
@@ -75,13 +75,15 @@ KINDS: dict[str, Kind] = {
             PROJECTED_OUTSIDE,
             "projection",
             "mocap puts the peer outside the image, the model confidently sees it inside",
-            "calibrated probability the model gives to 'in view'",
+            "posterior probability that 'not in view' is wrong, from the model's presence "
+            "scores on in-view and out-of-view frames",
         ),
         Kind(
             PROJECTED_INSIDE,
             "projection",
             "mocap puts the peer inside the image, the model confidently sees nothing",
-            "calibrated probability the model gives to 'not in view'",
+            "posterior probability that 'in view' is wrong, from the model's presence scores "
+            "on in-view and out-of-view frames",
         ),
         Kind(
             CALIBRATION,

@@ -61,7 +61,7 @@ def trained_rows(ckpt: Checkpoint, rec: Recording) -> TrainedRows:
             return TrainedRows(np.ones(n, bool), note)
         return TrainedRows(np.zeros(n, bool), "the checkpoint never saw this recording")
     table = split_index(rec, data)
-    mask = (table["split"] == "train").to_numpy()
+    mask = (table["split"] == "train").to_numpy().copy()  # pandas may hand out a read-only view
     if data.only_visible:
         mask &= table["visible"].to_numpy(bool)
     note = "training split recomputed from the checkpoint's data config"
