@@ -12,7 +12,7 @@ from fastapi.responses import FileResponse
 from fastapi.staticfiles import StaticFiles
 
 from app import errors
-from app.routers import evals, frames, meta, recordings, scene, videos
+from app.routers import audits, evals, frames, meta, recordings, scene, videos
 from app.security import AccessMiddleware
 from app.settings import Settings
 from app.state import build_services
@@ -41,7 +41,7 @@ def create_app(settings: Settings | None = None, *, start_scene: bool = True) ->
     )
     app.state.services = services
     errors.install(app)
-    for module in (meta, recordings, frames, evals, scene, videos):
+    for module in (meta, recordings, frames, evals, scene, videos, audits):
         app.include_router(module.router, prefix="/api")
 
     @app.get("/", include_in_schema=False)

@@ -9,6 +9,7 @@ import { initScene } from "./scene.js";
 import "./export.js";
 import { setEvals } from "./errors.js";
 import { setPlotEvals } from "./plots.js";
+import "./audit.js";
 
 const recordingSelect = document.getElementById("recording");
 const cameraSelect = document.getElementById("camera");
@@ -192,9 +193,27 @@ ledSelect.addEventListener("change", () => {
 document.querySelectorAll(".tabs button").forEach((b) => b.addEventListener("click", () => selectTab(b.dataset.tab)));
 
 on("row", writeHash);
-on("open", async ({ recording, row, camera, peer, checkpoint }) => {
+// Show exactly these overlays (and this LED channel), as a finding on the audit page asks.
+function applyView({ overlays, led }) {
+  if (overlays) {
+    state.overlays = new Set(overlays);
+    document.querySelectorAll("#overlays input[data-overlay]").forEach((box) => {
+      box.checked = state.overlays.has(box.dataset.overlay);
+    });
+  }
+  if (led && state.recordingInfo?.led_names.includes(led)) {
+    state.led = led;
+    ledSelect.value = led;
+  }
+}
+
+on("open", async ({ recording, row, camera, peer, checkpoint, overlays, led }) => {
   selectTab("viewer");
   await selectRecording(recording, { camera, peer, row, checkpoint: checkpoint ?? state.checkpoint });
+  if (overlays || led) {
+    applyView({ overlays, led });
+    emit("view");
+  }
 });
 
 main();
