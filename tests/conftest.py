@@ -136,3 +136,43 @@ def written_recording(recording_factory: Callable[..., WrittenRecording]) -> Wri
 # ============================================================================================
 # End of recording fixtures.
 # ============================================================================================
+
+
+# ============================================================================================
+# Audit fixtures (ledpretext.audit, ledpretext.synth.faults): a faulty synthetic recording and
+# its clean twin (same seed, so the same frames), written once per session.
+# ============================================================================================
+
+
+def faulty_pair_config(faults: Any) -> Any:
+    """A 12 s, 160x90 synthetic recording with the given FaultConfig."""
+    from ledpretext.synth import SynthConfig
+
+    return SynthConfig(
+        minutes=0.2, seed=5, width=160, height=90, peer_bias=0.8, led_period_s=2.0, faults=faults
+    )
+
+
+@pytest.fixture(scope="session")
+def faulty_pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Any, Path, Any]:
+    """(faulty path, its truth, clean path, its truth): 30% of LED message states flipped, LED
+    messages 0.3 s late, RM2's mocap missing from 4 to 6 s, the principal point off by (5, -3) px."""
+    from ledpretext.synth import FaultConfig, generate
+
+    faults = FaultConfig(
+        flip_led_share=0.3,
+        led_delay_s=0.3,
+        mocap_dropouts=((4.0, 6.0),),
+        mocap_dropout_robots=("RM2",),
+        calibration_shift_px=(5.0, -3.0),
+    )
+    folder = tmp_path_factory.mktemp("faulty_pair")
+    faulty, clean = folder / "faulty.mcap", folder / "clean.mcap"
+    truth = generate(faulty_pair_config(faults), faulty, progress=False)
+    clean_truth = generate(faulty_pair_config(FaultConfig()), clean, progress=False)
+    return faulty, truth, clean, clean_truth
+
+
+# ============================================================================================
+# End of audit fixtures.
+# ============================================================================================

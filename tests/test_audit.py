@@ -459,6 +459,32 @@ def test_stream_duplicates() -> None:
 # ============================================================================================
 
 
+def test_the_injected_dropout_is_found_and_the_clean_twin_has_no_mocap_findings(
+    faulty_pair,
+) -> None:
+    from ledpretext.recording import Recording
+
+    faulty, _, clean, _ = faulty_pair
+    found = {}
+    for name, path in (("faulty", faulty), ("clean", clean)):
+        with Recording.open(path) as rec:
+            robots = sorted(rec.robots)
+            found[name] = audit_index(
+                rec.index,
+                led_names=rec.led_names,
+                led_events={r: rec.led_events(r) for r in robots},
+                poses={r: rec.poses(r) for r in robots},
+                cameras=rec.cameras,
+                read_jpeg=rec.jpeg,
+            ).findings
+            start = int(rec.poses("RM1")[0][0])
+    gaps = [f for f in found["faulty"] if f.kind == "mocap_gap"]
+    assert gaps and {f.subject for f in gaps} == {"RM2"}
+    assert all(f.data["start_ns"] <= start + 4e9 and f.data["end_ns"] >= start + 6e9 for f in gaps)
+    assert [f.kind for f in found["faulty"]] == ["mocap_gap"] * len(gaps)
+    assert found["clean"] == []
+
+
 def test_audit_index_runs_every_audit_and_counts_them() -> None:
     table = synthetic_table(minutes=4, delay_s=0.3, flip=0.05, seed=9)
     index = table.index

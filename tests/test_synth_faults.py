@@ -8,46 +8,20 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+from conftest import faulty_pair_config
 
 from ledpretext.errors import ConfigError
 from ledpretext.recording import Recording
 from ledpretext.robots import ROBOMASTER_CAMERA
-from ledpretext.synth import FaultConfig, SynthConfig, generate, truth_path
+from ledpretext.synth import FaultConfig, SynthConfig, truth_path
 from ledpretext.synth import faults as f
 from ledpretext.synth.policy import LedStream, MocapStream, led_stream
 
 LEDS = ("bf", "bb", "tl", "tr")
-FAULTS = FaultConfig(
-    flip_led_share=0.3,
-    led_delay_s=0.3,
-    mocap_dropouts=((4.0, 6.0),),
-    mocap_dropout_robots=("RM2",),
-    calibration_shift_px=(5.0, -3.0),
-)
 
 
 def tiny(faults: FaultConfig | None = None) -> SynthConfig:
-    return SynthConfig(
-        minutes=0.2,
-        seed=5,
-        width=160,
-        height=90,
-        peer_bias=0.8,
-        led_period_s=2.0,
-        faults=faults or FaultConfig(),
-    )
-
-
-@pytest.fixture(scope="module")
-def pair(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, pd.DataFrame, Path, pd.DataFrame]:
-    folder = tmp_path_factory.mktemp("faults")
-    faulty, clean = folder / "faulty.mcap", folder / "clean.mcap"
-    return (
-        faulty,
-        generate(tiny(FAULTS), faulty, progress=False),
-        clean,
-        generate(tiny(), clean, progress=False),
-    )
+    return faulty_pair_config(faults or FaultConfig())
 
 
 # --- the pure functions ---
@@ -114,8 +88,8 @@ def test_bad_faults_name_their_field(faults: FaultConfig, field: str) -> None:
 # --- a faulty recording and its clean twin ---
 
 
-def test_the_index_gives_the_labels_the_truth_says_were_recorded(pair) -> None:
-    faulty, truth, _, _ = pair
+def test_the_index_gives_the_labels_the_truth_says_were_recorded(faulty_pair) -> None:
+    faulty, truth, _, _ = faulty_pair
     with Recording.open(faulty) as rec:
         index = rec.index
         for name in LEDS:
@@ -132,8 +106,8 @@ def test_the_index_gives_the_labels_the_truth_says_were_recorded(pair) -> None:
         assert first_led == index["t_ns"].min() - 51_300_000 + 300_000_000  # START + delay
 
 
-def test_mocap_dropout_is_in_the_recording_and_in_the_truth(pair) -> None:
-    faulty, truth, _, _ = pair
+def test_mocap_dropout_is_in_the_recording_and_in_the_truth(faulty_pair) -> None:
+    faulty, truth, _, _ = faulty_pair
     with Recording.open(faulty) as rec:
         t1, t2 = rec.poses("RM1")[0], rec.poses("RM2")[0]
         start = t1[0]
@@ -145,8 +119,8 @@ def test_mocap_dropout_is_in_the_recording_and_in_the_truth(pair) -> None:
         assert (gap > 0.02).all()
 
 
-def test_calibration_error_shifts_the_index_projection(pair) -> None:
-    faulty, truth, _, _ = pair
+def test_calibration_error_shifts_the_index_projection(faulty_pair) -> None:
+    faulty, truth, _, _ = faulty_pair
     with Recording.open(faulty) as rec:
         index = rec.index
         both = index["visible"].to_numpy() & truth["visible"].to_numpy()
@@ -156,8 +130,8 @@ def test_calibration_error_shifts_the_index_projection(pair) -> None:
         assert np.median(dv) == pytest.approx(-3.0, abs=0.5)
 
 
-def test_faults_leave_the_frames_alone(pair) -> None:
-    faulty, truth, clean, clean_truth = pair
+def test_faults_leave_the_frames_alone(faulty_pair) -> None:
+    faulty, truth, clean, clean_truth = faulty_pair
     with Recording.open(faulty) as a, Recording.open(clean) as b:
         assert len(a.index) == len(b.index)
         for row in (0, len(a.index) // 2, len(a.index) - 1):
