@@ -1,0 +1,366 @@
+"""Label-quality audits on a faulty synthetic recording: do they find what was injected, and does
+leaving their findings out of training help?
+
+    python benchmarks/bench_audit.py --quick    # a few minutes end to end; numbers meaningless
+    python benchmarks/bench_audit.py            # CPU budget: 20-minute recording, recipe training
+    python benchmarks/bench_audit.py --folds 1  # one model; its training rows are predicted in-sample
+
+(a) generates a faulty recording (5% of LED labels flipped, LED messages delayed by 300 ms, three
+    mocap dropouts) and its clean twin (same seed: the same frames, the true labels); LED changes
+    come at random phases to the frames (`led_jitter_s`), as a robot's own timer does
+(b) trains Pretext models on the faulty recording with the project's recipe (`TrainConfig`
+    defaults); with --folds 2 two models on alternating time blocks of its training split, so every
+    row is predicted by a model that did not train on it (confident learning's cross-fitting)
+(c) runs every audit and prints: recall and precision of the flipped labels on visible, facing LEDs,
+    the clock offset against the injected one, the mocap dropouts found, and the findings on the
+    clean twin (same predictions, since the frames are the same: every finding there is false)
+(d) trains again with the exported exclusion list (rows with a finding scoring >= 0.5) and prints
+    E_uv / E_psi of both models on the test split of the clean twin, side by side
+
+Everything goes to --out (recordings are cached there); the numbers also to bench_audit.json.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import hashlib
+import json
+import multiprocessing as mp
+import shutil
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+
+from ledpretext.audit import AuditConfig, AuditStore, ExclusionRule, audit_index
+from ledpretext.audit.exclusions import write_exclusion_list
+from ledpretext.audit.leds import lone_visible
+from ledpretext.audit.predictions import predict_rows
+from ledpretext.checkpoint import load_checkpoint
+from ledpretext.configio import to_dict
+from ledpretext.data import DataConfig, SplitConfig, load_frames, split_index
+from ledpretext.evaluate import load_model, per_sample_table
+from ledpretext.metrics import summarize
+from ledpretext.recording import Recording
+from ledpretext.synth import FaultConfig, SynthConfig, generate
+from ledpretext.synth.generate import START_NS
+from ledpretext.train import TrainConfig, predict, resolve_device, train
+
+INJECTED_DELAY_S = 0.3
+FLIP_SHARE = 0.05
+
+# name -> recording minutes, image size, what of the recipe a short run must change
+SETTINGS = {
+    "quick": dict(minutes=1.5, size=(160, 90), epochs=1, batch=16, block_s=10.0, guard_s=1.0),
+    "cpu": dict(minutes=20.0, size=(640, 360), epochs=None, batch=None, block_s=None, guard_s=None),
+}
+
+
+def dropouts(minutes: float) -> tuple[tuple[float, float], ...]:
+    """Three dropouts of 2, 3.5 and 0.8 s at a quarter, half and three quarters of the recording."""
+    d = minutes * 60
+    return ((0.25 * d, 0.25 * d + 2.0), (0.5 * d, 0.5 * d + 3.5), (0.75 * d, 0.75 * d + 0.8))
+
+
+def synth_configs(
+    minutes: float, size: tuple[int, int], seed: int
+) -> tuple[SynthConfig, SynthConfig]:
+    faults = FaultConfig(
+        flip_led_share=FLIP_SHARE, led_delay_s=INJECTED_DELAY_S, mocap_dropouts=dropouts(minutes)
+    )
+    base = SynthConfig(minutes=minutes, seed=seed, width=size[0], height=size[1], led_jitter_s=1.5)
+    return dataclasses.replace(base, faults=faults), base
+
+
+def _generate(args: tuple[SynthConfig, Path]) -> pd.DataFrame:
+    config, path = args
+    truth_file = path.with_name(path.stem + ".truth.parquet")
+    if path.exists() and truth_file.exists():
+        return pd.read_parquet(truth_file)
+    truth = generate(config, path, progress=False)
+    truth.to_parquet(truth_file, index=False)
+    return truth
+
+
+def recipe(recording: Path, run_dir: Path, setting: dict, seed: int, exclude: Path | None = None):
+    """TrainConfig defaults (the project's recipe); a short setting shortens only what it must."""
+    config = TrainConfig(run_dir=run_dir, seed=seed, progress=False)
+    config.data = dataclasses.replace(config.data, recordings=(recording,), exclude=exclude)
+    if setting["block_s"] is not None:
+        config.data.split = dataclasses.replace(
+            config.data.split, block_s=setting["block_s"], guard_s=setting["guard_s"]
+        )
+    if setting["epochs"] is not None:
+        config.optim = dataclasses.replace(
+            config.optim, epochs=setting["epochs"], batch_size=setting["batch"], warmup_epochs=0.2
+        )
+    return config
+
+
+def trained(config: TrainConfig) -> Path:
+    """Train once; a finished run of the same config (and exclusion list) is reused."""
+    done = Path(config.run_dir) / "done"
+    excluded = Path(config.data.exclude).read_text() if config.data.exclude else ""
+    key = hashlib.sha256((json.dumps(to_dict(config)) + excluded).encode()).hexdigest()
+    if not done.exists() or done.read_text() != key:
+        shutil.rmtree(config.run_dir, ignore_errors=True)  # no resume from another config
+        train(config)
+        done.write_text(key)
+    return Path(config.run_dir) / "best.safetensors"
+
+
+def fold_exclusions(rec: Recording, data: DataConfig, folds: int, out: Path) -> list[Path]:
+    """Per fold, an exclusion list of the training rows of the other folds (time blocks of the
+    split's block length; rows within the split's guard of a fold boundary go to no fold)."""
+    table = split_index(rec, data)
+    train_rows = table["split"].to_numpy() == "train"
+    t = (table["t_ns"].to_numpy() - table["t_ns"].min()) * 1e-9
+    block = np.floor(t / data.split.block_s).astype(np.int64)
+    blocks = np.unique(block[train_rows])
+    fold_of_block = dict(
+        zip(blocks, np.random.default_rng(7).permutation(len(blocks)) % folds, strict=True)
+    )
+    fold = np.array([fold_of_block.get(b, -1) for b in block])
+    offset = t - block * data.split.block_s
+    near = (offset < data.split.guard_s) | (offset > data.split.block_s - data.split.guard_s)
+    name = Path(rec.path).name
+    paths = []
+    for k in range(folds):
+        leave = train_rows & ((fold != k) | near)
+        rows = table["row"].to_numpy()[leave]
+        paths.append(
+            write_exclusion_list(
+                out / f"fold{k}.exclude.csv",
+                [(name, int(r)) for r in rows],
+                [f"fold {k} of {folds}"],
+            )
+        )
+    return paths
+
+
+def led_scores(
+    index: pd.DataFrame,
+    truth: pd.DataFrame,
+    found: list,
+    names: tuple[str, ...],
+    held_out: np.ndarray,
+) -> dict:
+    """Recall and precision of the led_label findings against the flipped labels on visible,
+    facing LEDs (also split by held-out and in-sample predictions); and of the led_lag findings
+    against the labels wrong only because of the delay."""
+    lone = lone_visible(index)
+    rows = index["row"].to_numpy()
+    flipped, stale = set(), set()
+    for name in names:
+        label = index[f"led_{name}"].to_numpy()
+        wrong = (label >= 0) & (label != truth[f"led_{name}"].to_numpy().astype(int))
+        flip = truth[f"flipped_{name}"].to_numpy(bool)
+        facing = index[f"facing_{name}"].to_numpy(bool) & lone
+        flipped |= {(int(r), name) for r in rows[wrong & flip & facing]}
+        stale |= {(int(r), name) for r in rows[wrong & ~flip]}
+    held = set(rows[held_out].tolist())
+    out = {}
+    for key, kind, truth_set, keep in (
+        ("led_label", "led_label", flipped, None),
+        ("led_label_held_out", "led_label", {x for x in flipped if x[0] in held}, True),
+        ("led_label_in_sample", "led_label", {x for x in flipped if x[0] not in held}, False),
+        ("led_lag", "led_lag", stale, None),
+    ):
+        got = {(f.row, f.subject) for f in found if f.kind == kind}
+        if keep is not None:
+            got = {x for x in got if (x[0] in held) == keep}
+        hit = len(got & truth_set)
+        out[key] = {
+            "recall": hit / len(truth_set) if truth_set else float("nan"),
+            "precision": hit / len(got) if got else float("nan"),
+            "hits": hit,
+            "truth": len(truth_set),
+            "found": len(got),
+        }
+    return out
+
+
+def dropouts_found(found: list, spans_s: tuple, t0_ns: int, robots: list[str]) -> dict:
+    """Per injected span: which robots' mocap_gap findings cover it."""
+    result = {}
+    for start, end in spans_s:
+        covering = {
+            f.subject
+            for f in found
+            if f.kind == "mocap_gap"
+            and f.data["start_ns"] <= t0_ns + start * 1e9 + 0.05e9
+            and f.data["end_ns"] >= t0_ns + end * 1e9 - 0.05e9
+        }
+        result[f"{start:.1f}-{end:.1f} s"] = sorted(covering)
+    return {"spans": result, "found": sum(set(v) == set(robots) for v in result.values())}
+
+
+def split_errors(
+    checkpoint: Path, recording: Path, split: SplitConfig, device: torch.device
+) -> dict:
+    """Median E_uv / E_psi (95% CI) of a checkpoint on the test split of `recording`."""
+    ckpt = load_checkpoint(checkpoint)
+    model, p_norm = load_model(ckpt, device)
+    data = DataConfig(recordings=(recording,), split=split)
+    with Recording.open(recording) as rec:
+        frames = load_frames(
+            [rec], data, "test", model.input_size, only_visible=False, progress=False
+        )
+    table = per_sample_table(
+        frames, predict(model, frames, p_norm, device=device), ckpt.robot.led_names
+    )
+    return summarize(table, n_bootstrap=1000)
+
+
+def audit_models(
+    faulty: Path, base: TrainConfig, setting: dict, seed: int, folds: int, out: Path
+) -> list[Path]:
+    """(b) The models whose predictions the audit uses: one, or one per fold of the time blocks."""
+    if folds == 1:
+        return [trained(base)]
+    with Recording.open(faulty) as rec:
+        lists = fold_exclusions(rec, base.data, folds, out)
+    return [
+        trained(recipe(faulty, out / f"fold{k}", setting, seed, lists[k])) for k in range(folds)
+    ]
+
+
+def audit(path: Path, predictions: pd.DataFrame, config: AuditConfig) -> tuple:
+    """(c) Every audit of one recording; returns the result and its index."""
+    with Recording.open(path) as rec:
+        robots = sorted(rec.robots)
+        result = audit_index(
+            rec.index,
+            led_names=rec.led_names,
+            led_events={r: rec.led_events(r) for r in robots},
+            poses={r: rec.poses(r) for r in robots},
+            cameras=rec.cameras,
+            predictions=predictions,
+            read_jpeg=rec.jpeg,
+            config=config,
+        )
+        return result, rec.index, rec.led_names, robots
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--quick", action="store_true", help="a few minutes; a smoke test only")
+    parser.add_argument(
+        "--folds", type=int, default=2, help="cross-fitted models (1: a single model)"
+    )
+    parser.add_argument("--minutes", type=float, default=None, help="override the recording length")
+    parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument("--out", type=Path, default=Path("benchmarks/out/audit"))
+    args = parser.parse_args()
+    name = "quick" if args.quick else "cpu"
+    setting = dict(SETTINGS[name])
+    minutes = args.minutes or setting["minutes"]
+    out = args.out / name
+    (out / "data").mkdir(parents=True, exist_ok=True)
+    started = time.perf_counter()
+    device = resolve_device("auto")
+
+    # (a) the faulty recording and its clean twin
+    faulty_cfg, clean_cfg = synth_configs(minutes, setting["size"], args.seed)
+    faulty, clean = out / "data" / "faulty.mcap", out / "data" / "clean.mcap"
+    with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
+        truth, _ = pool.map(_generate, [(faulty_cfg, faulty), (clean_cfg, clean)])
+    print(f"(a) {faulty.name} and {clean.name}: {minutes:g} min, {len(truth)} rows", flush=True)
+
+    # (b) models on the faulty recording
+    base = recipe(faulty, out / "runs" / "base", setting, args.seed)
+    checkpoints = audit_models(faulty, base, setting, args.seed, args.folds, out / "runs")
+    print(f"(b) {len(checkpoints)} model(s), {time.perf_counter() - started:.0f} s", flush=True)
+
+    # (c) every audit; the twin gets the same predictions (same frames, same rows)
+    with Recording.open(faulty) as rec:
+        predictions, notes = predict_rows(rec, checkpoints, device=device)
+    config = AuditConfig(store=out / "runs" / "ledpretext.sqlite", progress=False)
+    result, index, names, robots = audit(faulty, predictions, config)
+    clean_result, clean_index, _, _ = audit(clean, predictions, config)
+    for other in (clean_index, truth):
+        for column in ("t_ns", "camera", "peer"):
+            assert (other[column].to_numpy() == index[column].to_numpy()).all(), "rows differ"
+    store = AuditStore(config.store)
+    for path, res in ((faulty, result), (clean, clean_result)):
+        store.save_run(
+            path,
+            res.findings,
+            started_at="bench",
+            checkpoints=[str(c) for c in checkpoints],
+            summary=res.summary,
+        )
+    held_out = predictions.set_index("row")["held_out"].reindex(index["row"]).to_numpy(bool)
+    leds = led_scores(index, truth, result.findings, names, held_out)
+    mocap = dropouts_found(result.findings, faulty_cfg.faults.mocap_dropouts, START_NS, robots)
+
+    # (d) with and without the exclusion list
+    rule = ExclusionRule("score", 0.5)
+    rows = store.excluded_rows(faulty.name, rule)
+    exclude = write_exclusion_list(
+        out / "runs" / "exclude.csv", [(faulty.name, r) for r in rows], [rule.describe()]
+    )
+    without = checkpoints[0] if args.folds == 1 else trained(base)
+    with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
+    errors = {
+        "without": split_errors(without, clean, base.data.split, device),
+        "with exclusions": split_errors(with_list, clean, base.data.split, device),
+    }
+    elapsed = time.perf_counter() - started
+
+    report(name, minutes, args.folds, elapsed, leds, result, mocap, clean_result, len(rows),
+           errors, notes)  # fmt: skip
+    numbers = {
+        "setting": name, "minutes": minutes, "folds": args.folds, "seconds": elapsed,
+        "led": leds, "clock_offsets": result.summary.get("clock_offsets"), "mocap": mocap,
+        "clean_counts": clean_result.counts(), "faulty_counts": result.counts(),
+        "excluded_rows": len(rows), "errors": errors,
+    }  # fmt: skip
+    (out / "bench_audit.json").write_text(json.dumps(numbers, indent=2, default=str))
+    return 0
+
+
+def report(
+    name, minutes, folds, elapsed, leds, result, mocap, clean_result, n_excluded, errors, notes
+) -> None:
+    def rp(d: dict) -> str:
+        return f"recall {d['recall']:.2f} ({d['hits']}/{d['truth']}), precision {d['precision']:.2f} ({d['hits']}/{d['found']})"
+
+    print(f"\nLabel-quality audit benchmark ({name}: {minutes:g}-min recording, {folds} fold(s), "
+          f"{elapsed / 60:.1f} min, torch threads {torch.get_num_threads()})")  # fmt: skip
+    print(
+        f"flipped LED labels (visible, facing; {FLIP_SHARE:.0%} injected): {rp(leds['led_label'])}"
+    )
+    print(f"  on rows with held-out predictions: {rp(leds['led_label_held_out'])}")
+    print(f"  on rows with in-sample predictions: {rp(leds['led_label_in_sample'])}")
+    print(f"stale LED labels (the {INJECTED_DELAY_S * 1000:.0f} ms delay): {rp(leds['led_lag'])}")
+    for e in result.summary.get("clock_offsets", []):
+        print(f"clock offset {e['camera']} -> {e['peer']}: {e['offset_ms']:+.0f} ms "
+              f"(95% CI {e['ci_ms'][0]:+.0f} .. {e['ci_ms'][1]:+.0f}, confidence {e['confidence']:.2f}, "
+              f"{'significant' if e['significant'] else 'not significant'}); injected "
+              f"{INJECTED_DELAY_S * 1000:+.0f} ms, error {e['offset_ms'] - INJECTED_DELAY_S * 1000:+.0f} ms")  # fmt: skip
+    print(f"mocap dropouts found (every robot): {mocap['found']}/{len(mocap['spans'])} "
+          f"{json.dumps(mocap['spans'])}")  # fmt: skip
+    print(f"findings on the faulty recording: {json.dumps(result.counts())}")
+    false = clean_result.counts()
+    print(f"false findings on the clean twin: {sum(false.values())} {json.dumps(false)}")
+    for note in result.summary.get("notes", []) + notes:
+        print(f"note: {note}")
+    print(f"\ntraining without / with the exclusion list ({n_excluded} rows with a finding >= 0.5), "
+          "test split of the clean twin:")  # fmt: skip
+    print(f"  {'model':<16} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC")
+    for label, s in errors.items():
+        print(f"  {label:<16} {s['E_uv_median']:6.1f} [{s['E_uv_median_lo']:.1f}, {s['E_uv_median_hi']:.1f}]"
+              f"{'':<5} {s['E_psi_median']:6.1f} [{s['E_psi_median_lo']:.1f}, {s['E_psi_median_hi']:.1f}]"
+              f"{'':<5} {s['led_auc']:.3f}")  # fmt: skip
+
+
+if __name__ == "__main__":
+    sys.exit(main())
