@@ -4,6 +4,7 @@ leaving their findings out of training help?
     python benchmarks/bench_audit.py --quick    # a few minutes end to end; numbers meaningless
     python benchmarks/bench_audit.py            # CPU budget: 20-minute recording, recipe training
     python benchmarks/bench_audit.py --folds 1  # one model; its training rows are predicted in-sample
+    python benchmarks/bench_audit.py --quick --oracle 1.5  # no training: a stand-in model (below)
 
 (a) generates a faulty recording (5% of LED labels flipped, LED messages delayed by 300 ms, three
     mocap dropouts) and its clean twin (same seed: the same frames, the true labels); LED changes
@@ -16,6 +17,10 @@ leaving their findings out of training help?
     clean twin (same predictions, since the frames are the same: every finding there is false)
 (d) trains again with the exported exclusion list (rows with a finding scoring >= 0.5) and prints
     E_uv / E_psi of both models on the test split of the clean twin, side by side
+
+`--oracle SPREAD` skips (b) and (d): the predictions are the renderer's truth plus noise (LED
+logits +-2.5 with Gaussian noise of that std, presence from the peer's drawn pixels, positions
+within 3 px): what the audits do with a model that reads LEDs that well, until the recipe trains one.
 
 Everything goes to --out (recordings are cached there); the numbers also to bench_audit.json.
 """
@@ -52,6 +57,7 @@ from ledpretext.synth.generate import START_NS
 from ledpretext.train import TrainConfig, predict, resolve_device, train
 
 INJECTED_DELAY_S = 0.3
+LED_NAMES = ("bf", "bb", "tl", "tr")  # the synthetic RoboMaster's LEDs
 FLIP_SHARE = 0.05
 
 # name -> recording minutes, image size, what of the recipe a short run must change
@@ -217,6 +223,42 @@ def split_errors(
     return summarize(table, n_bootstrap=1000)
 
 
+def oracle_predictions(
+    truth: pd.DataFrame, names: tuple[str, ...], spread: float, seed: int
+) -> pd.DataFrame:
+    """A stand-in for a model that reads the LEDs: the true states (and poses) plus noise."""
+    rng = np.random.default_rng(seed)
+    n = len(truth)
+    pred = pd.DataFrame({"row": np.arange(n), "held_out": True})
+    for name in names:
+        z = np.where(truth[f"led_{name}"].to_numpy(bool), 2.5, -2.5) + rng.normal(0, spread, n)
+        pred[f"led_{name}_prob"] = 1 / (1 + np.exp(-z))
+    seen = truth["visible"].to_numpy(bool) & (truth["peer_pixels"].to_numpy() > 0)
+    presence = np.where(seen, 0.0, -3.0) + rng.normal(0, 0.6, n)
+    pred["p_peak"] = 1 / (1 + np.exp(-presence))
+    pred["u_pred"] = truth["u"].to_numpy() + rng.normal(0, 3, n)
+    pred["v_pred"] = truth["v"].to_numpy() + rng.normal(0, 3, n)
+    pred["psi_pred"] = truth["psi"].to_numpy()
+    return pred
+
+
+def clean_findings(found: list, truth: pd.DataFrame) -> dict:
+    """Findings on the clean twin per kind, with "in view but hidden" apart: a projected_inside
+    finding where the drawn peer is (almost) fully occluded is the model being right about a
+    geometric label, not a false finding."""
+    hidden = (truth["peer_pixels"].to_numpy() == 0) | (
+        truth["occluded_fraction"].fillna(1.0).to_numpy() >= 0.9
+    )
+    false: dict[str, int] = {}
+    occluded = 0
+    for f in found:
+        if f.kind == "projected_inside" and f.row is not None and hidden[f.row]:
+            occluded += 1
+        else:
+            false[f.kind] = false.get(f.kind, 0) + 1
+    return {"false": false, "hidden_peer": occluded}
+
+
 def audit_models(
     faulty: Path, base: TrainConfig, setting: dict, seed: int, folds: int, out: Path
 ) -> list[Path]:
@@ -257,6 +299,12 @@ def main() -> int:
     )
     parser.add_argument("--minutes", type=float, default=None, help="override the recording length")
     parser.add_argument("--seed", type=int, default=11)
+    parser.add_argument(
+        "--oracle",
+        type=float,
+        default=0.0,
+        help="LED logit noise of a stand-in model (no training)",
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/audit"))
     args = parser.parse_args()
     name = "quick" if args.quick else "cpu"
@@ -269,20 +317,26 @@ def main() -> int:
 
     # (a) the faulty recording and its clean twin
     faulty_cfg, clean_cfg = synth_configs(minutes, setting["size"], args.seed)
-    faulty, clean = out / "data" / "faulty.mcap", out / "data" / "clean.mcap"
+    tag = f"{minutes:g}min_seed{args.seed}"  # cached recordings are per length and seed
+    faulty, clean = out / "data" / f"faulty_{tag}.mcap", out / "data" / f"clean_{tag}.mcap"
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
         truth, _ = pool.map(_generate, [(faulty_cfg, faulty), (clean_cfg, clean)])
     print(f"(a) {faulty.name} and {clean.name}: {minutes:g} min, {len(truth)} rows", flush=True)
 
-    # (b) models on the faulty recording
+    # (b) models on the faulty recording (or the stand-in)
     base = recipe(faulty, out / "runs" / "base", setting, args.seed)
-    checkpoints = audit_models(faulty, base, setting, args.seed, args.folds, out / "runs")
-    print(f"(b) {len(checkpoints)} model(s), {time.perf_counter() - started:.0f} s", flush=True)
+    if args.oracle > 0:
+        checkpoints, notes = [], [f"oracle predictions (LED logit noise {args.oracle:g})"]
+        predictions = oracle_predictions(truth, LED_NAMES, args.oracle, args.seed)
+    else:
+        checkpoints = audit_models(faulty, base, setting, args.seed, args.folds, out / "runs")
+        print(f"(b) {len(checkpoints)} model(s), {time.perf_counter() - started:.0f} s", flush=True)
+        with Recording.open(faulty) as rec:
+            predictions, notes = predict_rows(rec, checkpoints, device=device)
 
     # (c) every audit; the twin gets the same predictions (same frames, same rows)
-    with Recording.open(faulty) as rec:
-        predictions, notes = predict_rows(rec, checkpoints, device=device)
-    config = AuditConfig(store=out / "runs" / "ledpretext.sqlite", progress=False)
+    store_name = "oracle.sqlite" if args.oracle > 0 else "ledpretext.sqlite"
+    config = AuditConfig(store=out / "runs" / store_name, progress=False)
     result, index, names, robots = audit(faulty, predictions, config)
     clean_result, clean_index, _, _ = audit(clean, predictions, config)
     for other in (clean_index, truth):
@@ -307,20 +361,23 @@ def main() -> int:
     exclude = write_exclusion_list(
         out / "runs" / "exclude.csv", [(faulty.name, r) for r in rows], [rule.describe()]
     )
-    without = checkpoints[0] if args.folds == 1 else trained(base)
-    with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
-    errors = {
-        "without": split_errors(without, clean, base.data.split, device),
-        "with exclusions": split_errors(with_list, clean, base.data.split, device),
-    }
+    errors = {}
+    if args.oracle == 0:
+        without = checkpoints[0] if args.folds == 1 else trained(base)
+        with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
+        errors = {
+            "without": split_errors(without, clean, base.data.split, device),
+            "with exclusions": split_errors(with_list, clean, base.data.split, device),
+        }
     elapsed = time.perf_counter() - started
 
-    report(name, minutes, args.folds, elapsed, leds, result, mocap, clean_result, len(rows),
+    twin = clean_findings(clean_result.findings, truth)
+    report(name, minutes, args.folds, elapsed, leds, result, mocap, twin, len(rows),
            errors, notes)  # fmt: skip
     numbers = {
         "setting": name, "minutes": minutes, "folds": args.folds, "seconds": elapsed,
         "led": leds, "clock_offsets": result.summary.get("clock_offsets"), "mocap": mocap,
-        "clean_counts": clean_result.counts(), "faulty_counts": result.counts(),
+        "clean": twin, "faulty_counts": result.counts(),
         "excluded_rows": len(rows), "errors": errors,
     }  # fmt: skip
     (out / "bench_audit.json").write_text(json.dumps(numbers, indent=2, default=str))
@@ -328,7 +385,7 @@ def main() -> int:
 
 
 def report(
-    name, minutes, folds, elapsed, leds, result, mocap, clean_result, n_excluded, errors, notes
+    name, minutes, folds, elapsed, leds, result, mocap, clean, n_excluded, errors, notes
 ) -> None:
     def rp(d: dict) -> str:
         return f"recall {d['recall']:.2f} ({d['hits']}/{d['truth']}), precision {d['precision']:.2f} ({d['hits']}/{d['found']})"
@@ -349,10 +406,16 @@ def report(
     print(f"mocap dropouts found (every robot): {mocap['found']}/{len(mocap['spans'])} "
           f"{json.dumps(mocap['spans'])}")  # fmt: skip
     print(f"findings on the faulty recording: {json.dumps(result.counts())}")
-    false = clean_result.counts()
-    print(f"false findings on the clean twin: {sum(false.values())} {json.dumps(false)}")
+    false = clean["false"]
+    print(
+        f"false findings on the clean twin: {sum(false.values())} {json.dumps(false)} (and "
+        f"{clean['hidden_peer']} projected_inside where the peer is in view but hidden)"
+    )
     for note in result.summary.get("notes", []) + notes:
         print(f"note: {note}")
+    if not errors:
+        print(f"\n(d) skipped (oracle predictions); the exclusion list has {n_excluded} rows")
+        return
     print(f"\ntraining without / with the exclusion list ({n_excluded} rows with a finding >= 0.5), "
           "test split of the clean twin:")  # fmt: skip
     print(f"  {'model':<16} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC")

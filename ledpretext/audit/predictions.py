@@ -91,7 +91,7 @@ def assign_models(trained: Sequence[np.ndarray]) -> tuple[np.ndarray, np.ndarray
     held = ~stacked
     any_held = held.any(axis=0)
     first = np.where(any_held, held.argmax(axis=0), 0)
-    return first, any_held
+    return first, np.asarray(any_held, bool)
 
 
 def predict_rows(

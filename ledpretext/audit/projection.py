@@ -5,6 +5,7 @@ camera calibration the model's positions disagree with by a constant offset (pur
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import pandas as pd
@@ -238,7 +239,8 @@ def calibration_findings(
     `sees` (from `projection_findings`) picks rows where the model sees the peer (>= 0.5).
     """
     index = index.reset_index(drop=True)
-    findings, summary = [], {}
+    findings: list[Finding] = []
+    summary: dict[str, dict[str, Any]] = {}
     confident = np.nan_to_num(sees, nan=0.0) >= 0.5
     u_pred = aligned(predictions, index, "u_pred")
     v_pred = aligned(predictions, index, "v_pred")

@@ -201,7 +201,8 @@ def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
     config.validate()
     started = now_utc()
     with Recording.open(recording) as rec:
-        predictions, notes = None, []
+        predictions: pd.DataFrame | None = None
+        notes: list[str] = []
         if config.checkpoint:
             predictions, notes = predict_rows(
                 rec,

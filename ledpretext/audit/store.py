@@ -267,7 +267,9 @@ class AuditStore:
         runs = self.runs(Path(recording_path).name)
         resolved = str(Path(recording_path).resolve())
         same = [r for r in runs if r.recording_path == resolved]
-        return (same or runs or [None])[0]
+        if same:
+            return same[0]
+        return runs[0] if runs else None
 
     # --- findings ---
 
@@ -287,7 +289,8 @@ class AuditStore:
         a verdict name, or "unreviewed"."""
         if sort not in SORTABLE:
             raise ConfigError(f"cannot sort by {sort!r}; columns: {', '.join(SORTABLE)}", "sort")
-        where, args = ["f.run_id = ?"], [run_id]
+        where: list[str] = ["f.run_id = ?"]
+        args: list[Any] = [run_id]
         if kinds:
             where.append(f"f.kind IN ({', '.join('?' * len(kinds))})")
             args += list(kinds)
