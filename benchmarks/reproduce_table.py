@@ -37,38 +37,82 @@ from ledpretext.evaluate import (
 from ledpretext.recording import Recording
 from ledpretext.synth import SynthConfig, generate
 from ledpretext.train import (
-    LossConfig,
     OptimConfig,
     TrainConfig,
     recipe_augment,
+    recipe_loss,
     recipe_model,
     train,
 )
 
-# name -> (minutes of train / val / test recording, builder, epochs, batch size, lr)
+# name -> recordings (minutes per train recording, val, test), builder, epochs, batch, lr.
+# Train recordings are separate rooms (one seed each): more rooms, less room to memorize.
 SETTINGS = {
-    "quick": dict(minutes=(2.0, 1.0, 1.0), builder="cpu_128x72", epochs=2, batch=16, lr=2e-3),
-    "cpu": dict(minutes=(30.0, 5.0, 10.0), builder="cpu_128x72", epochs=15, batch=32, lr=2e-3),
-    "full": dict(minutes=(240.0, 20.0, 20.0), builder="paper", epochs=40, batch=32, lr=1e-3),
+    "quick": dict(
+        train=(2.0,),
+        val=1.0,
+        test=1.0,
+        builder="cpu_128x72",
+        epochs=2,
+        ub_epochs=2,
+        batch=16,
+        lr=2e-3,
+    ),
+    "cpu": dict(
+        train=(15.0, 15.0, 15.0),
+        val=5.0,
+        test=10.0,
+        builder="cpu_128x72",
+        epochs=10,
+        # The Upperbound converges in a few epochs (28 px / 14 deg after two); half the Pretext's
+        # budget keeps the benchmark within 2 h and can only make the upper bound weaker.
+        ub_epochs=5,
+        batch=32,
+        lr=2e-3,
+    ),
+    "full": dict(
+        train=(60.0,) * 4,
+        val=20.0,
+        test=20.0,
+        builder="paper",
+        epochs=40,
+        ub_epochs=40,
+        batch=32,
+        lr=1e-3,
+    ),
 }
+TRAIN_SEEDS = (101, 102, 103, 104)
+VAL_SEED, TEST_SEED = 204, 303
+# LEDs re-randomize every second (the paper: 5 s). With ~30x fewer frames than the paper's 116k,
+# more label draws per frame keep the LED labels from being memorized through the scene
+# (docs/method.md, "Budget"). Everything else is the synthetic lab's default.
+BENCH_SYNTH = SynthConfig(led_period_s=1.0)
 
 
 def _generate(args: tuple[SynthConfig, Path]) -> Path:
     config, path = args
-    generate(config, path, progress=False)
+    partial = path.with_name(f".{path.name}.partial")  # an interrupted run never leaves half a file
+    truth = generate(config, partial, progress=False)
+    # The renderer's truth (incl. how much of the peer obstacles hide) for analysis.
+    truth.to_parquet(path.with_suffix(".truth.parquet"))
+    os.replace(partial, path)
     return path
 
 
 def make_recordings(
-    out: Path, minutes: tuple[float, float, float], base: SynthConfig, pool: ProcessPoolExecutor
-) -> dict[str, Path]:
-    """Train / val / test recordings with different seeds, generated in parallel, cached."""
-    paths, todo = {}, []
-    for (split, seed), mins in zip(
-        (("train", 101), ("val", 202), ("test", 303)), minutes, strict=True
-    ):
-        path = out / "data" / f"{split}_{mins:g}min_seed{seed}.mcap"
-        paths[split] = path
+    out: Path, setting: dict, base: SynthConfig, pool: ProcessPoolExecutor
+) -> dict[str, tuple[Path, ...]]:
+    """Train / val / test recordings with different seeds (rooms), generated in parallel, cached."""
+    plan = [
+        ("train", seed, mins) for seed, mins in zip(TRAIN_SEEDS, setting["train"], strict=False)
+    ]
+    plan += [("val", VAL_SEED, setting["val"]), ("test", TEST_SEED, setting["test"])]
+    paths: dict[str, tuple[Path, ...]] = {"train": (), "val": (), "test": ()}
+    todo = []
+    for split, seed, mins in plan:
+        name = f"{split}_{mins:g}min_seed{seed}_led{base.led_period_s:g}s_obst{base.n_obstacles}"
+        path = out.parent / "data" / f"{name}.mcap"
+        paths[split] += (path,)
         if not path.exists():
             path.parent.mkdir(parents=True, exist_ok=True)
             todo.append((dataclasses.replace(base, minutes=mins, seed=seed), path))
@@ -111,11 +155,11 @@ def main() -> int:
     workers = args.workers or (1 if torch.cuda.is_available() else 2)
     threads = max(1, (os.cpu_count() or 2) // workers)
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=mp.get_context("spawn"))
-    paths = make_recordings(out, s["minutes"], SynthConfig(), pool)
+    paths = make_recordings(out, s, BENCH_SYNTH, pool)
     data = DataConfig(
-        train_recordings=(paths["train"],),
-        val_recordings=(paths["val"],),
-        test_recordings=(paths["test"],),
+        train_recordings=paths["train"],
+        val_recordings=paths["val"],
+        test_recordings=paths["test"],
         # The CPU budget trains on in-view frames only (docs/method.md); a GPU affords all frames.
         only_visible=name != "full",
     )
@@ -123,16 +167,24 @@ def main() -> int:
         TrainConfig(
             data=data,
             model=dataclasses.replace(recipe_model(), builder=s["builder"]),
-            loss=LossConfig(kind=kind),  # type: ignore[arg-type]
-            optim=OptimConfig(epochs=epochs, batch_size=s["batch"], lr=s["lr"]),
+            loss=dataclasses.replace(recipe_loss(), kind=kind),  # type: ignore[arg-type]
+            optim=OptimConfig(
+                epochs=epochs if kind == "pretext" else args.epochs or s["ub_epochs"],
+                batch_size=s["batch"],
+                lr=s["lr"],
+                # A long warm-up only delays the pretext leaving chance; the Upperbound's position
+                # map trained worse with the short one (val E_uv 50 vs 28 px after two epochs).
+                warmup_epochs=0.25 if kind == "pretext" else 1.0,
+            ),
             augment=recipe_augment(),
             run_dir=out / "runs" / f"{kind}_r{replica}",
             seed=replica,
             threads=threads,
             progress=False,
         )
-        for replica in range(args.replicas)
+        # All Pretext runs first: they are the long ones, two run side by side.
         for kind in args.models.split(",")
+        for replica in range(args.replicas)
     ]
     groups: dict[str, list[pd.DataFrame]] = {}
     for config, summary in zip(configs, pool.map(_train_and_evaluate, configs), strict=True):
@@ -168,7 +220,8 @@ def main() -> int:
     table.to_csv(out / "table.csv", index=False)
     elapsed = time.perf_counter() - started
     print(
-        f"\nTable I ({name}, {args.replicas} replicas, {epochs} epochs, {elapsed / 60:.1f} min, "
+        f"\nTable I ({name}, {args.replicas} replicas, {epochs} epochs (Upperbound "
+        f"{args.epochs or s['ub_epochs']}), {elapsed / 60:.1f} min, "
         f"torch threads {torch.get_num_threads()}):\n"
     )
     print(markdown)

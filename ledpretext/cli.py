@@ -5,17 +5,26 @@ User errors (bad files, bad configs) print one line and exit with code 2, never 
 
 from __future__ import annotations
 
+import functools
+import json
 import sys
+from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal, Union
 
 import tyro
 
 from ledpretext.audit.run import AuditConfig
-from ledpretext.errors import LedpretextError
+from ledpretext.configio import from_dict
+from ledpretext.errors import ConfigError, LedpretextError
 from ledpretext.evaluate import EvalConfig
+from ledpretext.io.h5 import H5ImportConfig
+from ledpretext.io.rerun_export import RerunExportConfig
 from ledpretext.synth import SynthConfig
 from ledpretext.train import TrainConfig
+
+Output = Annotated[Path, tyro.conf.arg(aliases=("-o",))]
 
 
 def synth(
@@ -44,14 +53,19 @@ def info(recording: Annotated[Path, tyro.conf.Positional], rebuild_index: bool =
         print(rec.info().format())
 
 
-def train(
-    config: Annotated[TrainConfig, tyro.conf.arg(name="")], exclude: Path | None = None
-) -> None:
+# `arg(name="")` drops the `config.` prefix of this level only (`--data.recordings`, `--seed`);
+# tyro's OmitArgPrefixes would drop every level's prefix and clash (data.split.seed vs seed).
+Flat = tyro.conf.arg(name="")
+
+
+def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> None:
     """Train a Pretext (LED labels only) or Upperbound (u, v, psi labels) model.
 
+    `--config-file FILE` (first, a JSON TrainConfig as the dashboard's jobs write it) gives the
+    defaults; flags after it override them.
+
     Args:
-        config: Nested options keep their section as prefix (--data.recordings, --optim.epochs):
-            two sections have a `seed`, so the prefixes cannot be dropped.
+        config: The training config.
         exclude: Exclusion list of frames to leave out of training and validation (as
             `ledpretext audit-export` writes it; same as --data.exclude).
     """
@@ -68,8 +82,11 @@ def train(
     print(f"best checkpoint: {best}")
 
 
-def eval(config: Annotated[EvalConfig, tyro.conf.OmitArgPrefixes]) -> None:  # noqa: A001
-    """Evaluate a checkpoint: per-sample table (Parquet) and summary with 95% CIs."""
+def eval(config: Annotated[EvalConfig, Flat]) -> None:  # noqa: A001
+    """Evaluate a checkpoint: per-sample table (Parquet) and summary with 95% CIs.
+
+    `--config-file FILE` (a JSON EvalConfig) gives the defaults; flags after it override them.
+    """
     from ledpretext.evaluate import evaluate
 
     summary = evaluate(config)
@@ -141,6 +158,8 @@ def serve(
     scene: bool = True,
     demo: bool = False,
     cache_mb: float = 512.0,
+    jobs: bool = True,
+    max_jobs: int = 1,
 ) -> None:
     """Serve the dashboard: belief maps, 3D scene and per-sample errors in the browser.
 
@@ -154,6 +173,8 @@ def serve(
         scene: Start the 3D scene (viser) on VISER_PORT.
         demo: First make the demo recording and checkpoint in DATA and RUNS (once).
         cache_mb: Bound of the on-disk cache of computed maps (RUNS/.cache/maps) [MiB].
+        jobs: Launch training and evaluation jobs from the page (RUNS/ledpretext.sqlite).
+        max_jobs: Jobs that run at once, each its own process.
     """
     from app.main import serve as run_server
     from app.settings import Settings
@@ -170,6 +191,8 @@ def serve(
             port=port,
             viser_port=viser_port if scene else None,
             cache_max_mb=cache_mb,
+            jobs=jobs,
+            max_jobs=max_jobs,
         )
     )
 
@@ -226,7 +249,64 @@ def render_video(
     print(f"wrote {result.mp4} ({result.frames} frames, {result.size[0]}x{result.size[1]})")
 
 
-COMMANDS = {
+@dataclass
+class ImportH5:
+    """Import one of the authors' HDF5 datasets; their projections become the labels."""
+
+    file: Annotated[Path, tyro.conf.Positional]  # the .h5 file (e.g. four_leds_training.h5)
+    out: Output  # the recording to write (.mcap)
+    config: Annotated[H5ImportConfig, tyro.conf.OmitArgPrefixes]
+
+    def run(self) -> None:
+        from ledpretext.io.h5 import import_h5
+
+        print(import_h5(self.file, self.out, self.config).format())
+
+
+@dataclass
+class ImportRos2:
+    """Import a ROS 2 bag (rosbag2 MCAP or sqlite3; no ROS install needed) via a topic map."""
+
+    bag: Annotated[Path, tyro.conf.Positional]  # bag directory, or its .mcap / .db3 file
+    map: Path  # the topic map (TOML), see docs/importing.md
+    out: Output  # the recording to write (.mcap)
+
+    def run(self) -> None:
+        from ledpretext.io.ros2 import import_ros2
+
+        print(import_ros2(self.bag, self.map, self.out).format())
+
+
+ImportSource = Union[  # noqa: UP007 - tyro reads the subcommand annotations of a Union
+    Annotated[ImportRos2, tyro.conf.subcommand("ros2")],
+    Annotated[ImportH5, tyro.conf.subcommand("h5")],
+]
+
+
+def import_(source: Annotated[ImportSource, tyro.conf.arg(name="")]) -> None:
+    """Import data recorded with other tools into a recording (see docs/importing.md)."""
+    source.run()
+
+
+def export(
+    target: Annotated[Literal["rerun"], tyro.conf.Positional],
+    recording: Annotated[Path, tyro.conf.Positional],
+    out: Output,
+    config: Annotated[RerunExportConfig, tyro.conf.OmitArgPrefixes],
+) -> None:
+    """Export a recording (and a checkpoint's maps and predictions) for another viewer.
+
+    Args:
+        target: rerun: a .rrd file for the Rerun viewer (`rerun out.rrd`).
+        recording: The recording (*.mcap).
+        out: The file to write (.rrd).
+    """
+    from ledpretext.io.rerun_export import export_rerun
+
+    print(export_rerun(recording, out, config).format())
+
+
+COMMANDS: dict[str, Callable[..., None]] = {
     "synth": synth,
     "info": info,
     "train": train,
@@ -235,12 +315,35 @@ COMMANDS = {
     "audit-export": audit_export,
     "serve": serve,
     "render-video": render_video,
+    "import": import_,
+    "export": export,
 }
+
+
+# Sub-commands whose config can come from a JSON file (`--config-file`), and its dataclass.
+CONFIG_FILES: dict[str, type] = {"train": TrainConfig, "eval": EvalConfig}
+
+
+def with_config_file(argv: list[str]) -> tuple[dict[str, Callable[..., Any]], list[str]]:
+    """COMMANDS with the config of `argv`'s sub-command defaulting to `--config-file`'s content."""
+    if len(argv) < 3 or argv[0] not in CONFIG_FILES or argv[1] != "--config-file":
+        return COMMANDS, argv
+    command, path = argv[0], Path(argv[2])
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise ConfigError(f"cannot read {path}: {exc}", field="--config-file") from exc
+    config = from_dict(CONFIG_FILES[command], data)
+    return COMMANDS | {command: functools.partial(COMMANDS[command], config=config)}, [
+        command,
+        *argv[3:],
+    ]
 
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        tyro.extras.subcommand_cli_from_dict(COMMANDS, args=argv, prog="ledpretext")
+        commands, args = with_config_file(list(sys.argv[1:] if argv is None else argv))
+        tyro.extras.subcommand_cli_from_dict(commands, args=args, prog="ledpretext")
     except LedpretextError as err:
         print(f"ledpretext: error: {err}", file=sys.stderr)
         return 2

@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -27,8 +29,8 @@ from ledpretext.checkpoint import (
     save_optimizer,
 )
 from ledpretext.configio import to_dict
-from ledpretext.data import DataConfig, FrameSet, led_layout, load_frames
-from ledpretext.errors import CheckpointError, ConfigError
+from ledpretext.data import DataConfig, FrameSet, led_layout, load_frames, split_rows
+from ledpretext.errors import CheckpointError, ConfigError, RecordingError
 from ledpretext.losses import pretext_loss, upperbound_loss
 from ledpretext.metrics import heading_error, position_error
 from ledpretext.model import MODELS, LedFCN, ModelConfig, ModelOutput, build_model
@@ -47,22 +49,51 @@ class LossConfig:
     heading_weight: Literal["pred", "target"] = (
         "pred"  # upperbound heading loss weighted by P_n or disc
     )
+    # Pretext schedule of W (docs/method.md, "Position first, heading second"): uniform LED
+    # weights for the first `heading_start_epochs`, then a linear blend into the cosine weights
+    # over `heading_ramp_epochs`. 0 and 0 = the paper's loss from the first step.
+    heading_start_epochs: float = 0.0
+    heading_ramp_epochs: float = 0.0
+    # Weight of the pretext's auxiliary LED term (losses.pretext_loss, docs/method.md); 0 = off.
+    led_aux: float = 0.0
+    # Weight and sharpness of the pretext's MIL term (LSE-pooled LED maps vs the frame's labels).
+    led_mil: float = 0.0
+    mil_sharpness: float = 4.0
+
+
+def heading_mix(config: LossConfig, epoch: float) -> float:
+    """The share of cosine (vs uniform) LED weights at fractional `epoch` (0 = start)."""
+    if epoch < config.heading_start_epochs:
+        return 0.0
+    if config.heading_ramp_epochs <= 0:
+        return 1.0
+    return min(1.0, (epoch - config.heading_start_epochs) / config.heading_ramp_epochs)
 
 
 @dataclass
 class OptimConfig:
     epochs: int = 15  # passes over the training split
-    batch_size: int = 32
+    batch_size: int = 32  # frames per optimizer step
     lr: float = 2e-3  # peak learning rate (AdamW), the reference code's
     weight_decay: float = 1e-4  # decoupled (AdamW)
     warmup_epochs: float = 1.0  # linear warm-up from 0, then cosine decay to `min_lr_ratio * lr`
-    min_lr_ratio: float = 0.05
+    min_lr_ratio: float = 0.05  # where the cosine decay ends, as a share of lr
     grad_clip: float = 1.0  # max global gradient norm; 0 disables
 
 
 def recipe_model() -> ModelConfig:
-    """The CPU recipe's network (docs/method.md): 128x72 input, field 36 px, no output BatchNorm."""
-    return ModelConfig(builder="cpu_128x72", head_norm=False)
+    """The CPU recipe's network (docs/method.md): 128x72 input, field 36 px, no output BatchNorm,
+    position logit gain 4 (P_n at softmax temperature 1/4)."""
+    return ModelConfig(builder="cpu_128x72", head_norm=False, p_gain=4.0)
+
+
+def recipe_loss() -> LossConfig:
+    """The CPU recipe's pretext loss (docs/method.md): the paper's, relu-clamped W, plus the
+    auxiliary LED term (0.25: every LED map learns where P_n points) and the MIL term (1.0: the
+    LED maps learn to fire on lit LEDs before P_n points anywhere)."""
+    return LossConfig(
+        kind="pretext", clamp="relu", p_norm="softmax", led_aux=0.25, led_mil=1.0, mil_sharpness=4.0
+    )
 
 
 def recipe_augment() -> AugmentConfig:
@@ -75,7 +106,7 @@ def recipe_augment() -> AugmentConfig:
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=recipe_model)
-    loss: LossConfig = field(default_factory=LossConfig)
+    loss: LossConfig = field(default_factory=recipe_loss)
     optim: OptimConfig = field(default_factory=OptimConfig)
     augment: AugmentConfig = field(default_factory=recipe_augment)
     run_dir: Path = Path("runs/run")  # checkpoints, metrics.jsonl and config.json go here
@@ -93,6 +124,10 @@ class TrainConfig:
                 field="model.builder",
             )
         o = self.optim
+        if not self.loss.mil_sharpness > 0:
+            raise ConfigError(
+                f"must be > 0, got {self.loss.mil_sharpness}", field="loss.mil_sharpness"
+            )
         if o.epochs < 1:
             raise ConfigError(f"must be >= 1, got {o.epochs}", field="optim.epochs")
         if o.batch_size < 1:
@@ -101,6 +136,11 @@ class TrainConfig:
             raise ConfigError(f"must be > 0, got {o.lr}", field="optim.lr")
         if o.warmup_epochs < 0:
             raise ConfigError(f"must be >= 0, got {o.warmup_epochs}", field="optim.warmup_epochs")
+        for name in ("heading_start_epochs", "heading_ramp_epochs", "led_aux", "led_mil"):
+            if getattr(self.loss, name) < 0:
+                raise ConfigError(
+                    f"must be >= 0, got {getattr(self.loss, name)}", field=f"loss.{name}"
+                )
 
 
 Batch = dict[str, torch.Tensor]
@@ -128,7 +168,9 @@ def compute_loss(
     stride: int,
     width: int,
     led_names: tuple[str, ...] | None = None,
+    mix: float = 1.0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """The configured loss; `mix` is the pretext's `heading_mix` (validation uses the full loss)."""
     if config.kind == "pretext":
         return pretext_loss(
             out,
@@ -137,6 +179,10 @@ def compute_loss(
             azimuths,
             clamp=config.clamp,
             p_norm=config.p_norm,
+            heading_mix=mix,
+            led_aux=config.led_aux,
+            led_mil=config.led_mil,
+            mil_sharpness=config.mil_sharpness,
             led_names=led_names,
         )
     return upperbound_loss(
@@ -213,10 +259,12 @@ def validate(
     for start in range(0, len(frames), 64):
         idx = torch.arange(start, min(start + 64, len(frames)))
         batch = batch_of(frames, idx, device)
-        loss, _ = compute_loss(
+        _, parts = compute_loss(
             config.loss, model(batch["image"]), batch, azimuths, model.stride, width
         )
-        total += float(loss) * len(idx)
+        # The paper's loss with full cosine weights and without the auxiliary LED term: the
+        # same yardstick for every epoch, whatever the schedule was doing at the time.
+        total += float(parts[config.loss.kind]) * len(idx)
         count += len(idx)
     stats = {"val_loss": total / max(1, count)}
     visible = frames.visible.numpy()
@@ -243,6 +291,7 @@ def train_epoch(
     epoch: int,
     generator: torch.Generator,
     device: torch.device,
+    progress: ProgressLog | None = None,
 ) -> dict[str, float]:
     model.train()
     o = config.optim
@@ -260,8 +309,9 @@ def train_epoch(
             group["lr"] = learning_rate(o, epoch * steps + step, steps)
         idx = order[step * o.batch_size : (step + 1) * o.batch_size]
         batch = apply_augment(batch_of(frames, idx, device), config.augment, mirror, generator)
+        mix = heading_mix(config.loss, epoch + step / steps)
         loss, parts = compute_loss(
-            config.loss, model(batch["image"]), batch, azimuths, model.stride, width, led_names
+            config.loss, model(batch["image"]), batch, azimuths, model.stride, width, led_names, mix
         )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
@@ -269,10 +319,13 @@ def train_epoch(
             torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
         optimizer.step()
         sums["loss"] = sums.get("loss", 0.0) + loss.item()
+        sums["heading_mix"] = sums.get("heading_mix", 0.0) + mix
         for name, value in parts.items():
             if value.numel() == 1:
                 sums[name] = sums.get(name, 0.0) + value.item()
         bar.set_postfix(loss=f"{sums['loss'] / (step + 1):.4f}")
+        if progress is not None:
+            progress.step(epoch + 1, step + 1, steps, loss.item())
     return {f"train_{k}": v / steps for k, v in sums.items()} | {
         "lr": optimizer.param_groups[0]["lr"]
     }
@@ -287,9 +340,11 @@ def train(config: TrainConfig) -> Path:
     device = resolve_device(config.device)
     run_dir = Path(config.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
+    progress = ProgressLog(run_dir, config.optim.epochs)
+    progress.phase("loading")
 
     recordings = [Recording.open(p) for p in config.data.all_recordings()]
-    robot = led_layout(recordings)
+    robot = check_data(config, recordings)
     if config.model.n_leds != len(robot.leds):
         # The LED count is the recording's: a config built for another layout is corrected, noted.
         config.model.n_leds = len(robot.leds)
@@ -297,20 +352,12 @@ def train(config: TrainConfig) -> Path:
     train_set = load_frames(
         recordings, config.data, "train", model.input_size, progress=config.progress
     )
+    # Validation frames pass the same filter as the training ones: a model trained on in-view
+    # frames always finds a robot, so its pretext loss on empty frames says nothing about learning
+    # and would pick the wrong epoch (docs/method.md, "Model selection").
     val_set = load_frames(
-        recordings,
-        config.data,
-        "val",
-        model.input_size,
-        only_visible=False,
-        progress=config.progress,
+        recordings, config.data, "val", model.input_size, progress=config.progress
     )
-    if len(train_set) < config.optim.batch_size:
-        raise ConfigError(
-            f"the training split has {len(train_set)} frames, fewer than one batch "
-            f"({config.optim.batch_size})",
-            field="data",
-        )
     azimuths = torch.as_tensor(robot.led_azimuths, dtype=torch.float32, device=device)
     mirror = _mirror_or_none(robot, config.augment)
     optimizer = torch.optim.AdamW(
@@ -319,6 +366,13 @@ def train(config: TrainConfig) -> Path:
     generator = torch.Generator().manual_seed(config.seed)
     start_epoch, best = _maybe_resume(config, run_dir, model, optimizer, generator)
     _write_json(run_dir / "config.json", to_dict(config))
+    progress.phase(
+        "training",
+        start_epoch=start_epoch,
+        epoch=start_epoch + 1,
+        step=0,
+        train_started=time.time(),
+    )
 
     for epoch in range(start_epoch, config.optim.epochs):
         started = time.perf_counter()
@@ -333,7 +387,9 @@ def train(config: TrainConfig) -> Path:
             epoch,
             generator,
             device,
+            progress,
         )
+        progress.phase("validating", epoch=epoch + 1)
         stats |= validate(model, val_set, config, azimuths, device) if len(val_set) else {}
         stats |= {
             "epoch": epoch + 1,
@@ -346,7 +402,46 @@ def train(config: TrainConfig) -> Path:
         best = min(best, selection)
         _log_epoch(run_dir, stats)
         _save(run_dir, model, config, robot, epoch + 1, stats, optimizer, generator, best, improved)
+    progress.phase("done", epoch=config.optim.epochs)
     return run_dir / "best.safetensors"
+
+
+def check_data(config: TrainConfig, recordings: Sequence[Recording]) -> RobotDescription:
+    """The recordings' LED layout, after what their indexes can tell before a frame is decoded:
+    one layout for all robots, mirror partners when flips are on, a split of at least one batch.
+    """
+    try:
+        robot = led_layout(recordings)
+    except RecordingError as exc:
+        where = f"{Path(exc.path).name}: " if exc.path else ""
+        raise ConfigError(where + exc.problem, field="data.recordings") from exc
+    _mirror_or_none(robot, config.augment)
+    n_train = sum(len(part) for _, part in split_rows(recordings, config.data, "train"))
+    if n_train < config.optim.batch_size:
+        raise ConfigError(
+            f"the training split has {n_train} frames, fewer than one batch "
+            f"({config.optim.batch_size})",
+            field="optim.batch_size",
+        )
+    return robot
+
+
+def preflight(config: TrainConfig) -> RobotDescription:
+    """Every check `train` makes before its first step, without decoding frames (for launchers
+    such as the dashboard, which reject a bad config before a job starts)."""
+    config.validate()
+    recordings = []
+    try:
+        for path in config.data.all_recordings():
+            try:
+                recordings.append(Recording.open(path))
+            except RecordingError as exc:
+                problem = f"{Path(path).name}: {exc.problem}"
+                raise ConfigError(problem, field="data.recordings") from exc
+        return check_data(config, recordings)
+    finally:
+        for rec in recordings:
+            rec.close()
 
 
 def _mirror_or_none(robot: RobotDescription, augment: AugmentConfig) -> torch.Tensor | None:
@@ -413,6 +508,64 @@ def _save(
 def _log_epoch(run_dir: Path, stats: dict[str, Any]) -> None:
     with open(run_dir / "metrics.jsonl", "a") as f:
         f.write(json.dumps(stats) + "\n")
+    # One line per epoch on stdout too: a run's log (a dashboard job's log file) tells its story.
+    shown = ("train_loss", "val_loss", "val_E_uv_px640", "val_E_psi_deg", "lr", "seconds")
+    parts = [f"{k} {stats[k]:.4g}" for k in shown if k in stats]
+    tqdm.write(f"epoch {stats['epoch']}: " + ", ".join(parts))
+
+
+class ProgressLog:
+    """Where a running training stands, for whoever watches it (the dashboard's jobs page).
+
+    `progress.json` holds the latest state (phase, epoch, step, running loss), replaced atomically;
+    `steps.jsonl` gets the mean training loss of the steps since its previous line. Both are
+    written at most every `interval_s` while training (phase changes at once), so a slow disk or a
+    tiny batch never makes the loop wait on them.
+    """
+
+    def __init__(self, run_dir: Path, epochs: int, interval_s: float = 1.0) -> None:
+        self.run_dir = Path(run_dir)
+        self.epochs = epochs
+        self.interval_s = interval_s
+        self.started = time.time()
+        self._last = -math.inf
+        self._state: dict[str, Any] = {"phase": "loading", "epoch": 0, "step": 0, "steps": 0}
+        self._epoch_loss = (0.0, 0)  # (sum, steps) of the current epoch
+        self._pending = (0.0, 0)  # (sum, steps) since the last steps.jsonl line
+
+    def phase(self, phase: str, **fields: Any) -> None:
+        self._state |= {"phase": phase, **fields}
+        self._write()
+
+    def step(self, epoch: int, step: int, steps: int, loss: float) -> None:
+        if self._state.get("epoch") != epoch:
+            self._epoch_loss = (0.0, 0)
+        total, count = self._epoch_loss
+        self._epoch_loss = (total + loss, count + 1)
+        pending, n = self._pending
+        self._pending = (pending + loss, n + 1)
+        self._state |= {"phase": "training", "epoch": epoch, "step": step, "steps": steps}
+        self._state["loss"] = self._epoch_loss[0] / self._epoch_loss[1]
+        if time.monotonic() - self._last >= self.interval_s or step == steps:
+            self._append_steps()
+            self._write()
+
+    def _append_steps(self) -> None:
+        pending, n = self._pending
+        if not n:
+            return
+        line = {k: self._state[k] for k in ("epoch", "step", "steps")}
+        line |= {"loss": pending / n, "time": time.time()}
+        with open(self.run_dir / "steps.jsonl", "a") as f:
+            f.write(json.dumps(line) + "\n")
+        self._pending = (0.0, 0)
+
+    def _write(self) -> None:
+        self._last = time.monotonic()
+        data = self._state | {"epochs": self.epochs, "started": self.started, "time": time.time()}
+        tmp = self.run_dir / "progress.json.tmp"
+        tmp.write_text(json.dumps(data))
+        os.replace(tmp, self.run_dir / "progress.json")
 
 
 def _write_json(path: Path, data: Any) -> None:
