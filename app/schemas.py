@@ -227,7 +227,17 @@ class FormFieldInfo(BaseModel):
 
     path: str = Field(description="dotted path in the config, e.g. optim.epochs")
     label: str
-    kind: Literal["int", "float", "bool", "choice", "text", "recordings", "checkpoint", "numbers"]
+    kind: Literal[
+        "int",
+        "float",
+        "bool",
+        "choice",
+        "text",
+        "recordings",
+        "checkpoint",
+        "exclusions",
+        "numbers",
+    ]
     default: Any
     help: str = Field(description="the comment on the field in the dataclass' source")
     section: str = Field(description="first path component; '' for top-level fields")

@@ -205,3 +205,21 @@ def test_export_the_exclusion_list(page, site: AuditSite) -> None:
     )
     page.screenshot(path=str(ARTIFACTS / "audit-export.png"))
     assert page.errors == []
+
+
+def test_the_train_form_offers_the_exported_lists(page, site: AuditSite) -> None:
+    page.click(".tabs button[data-tab='train']")
+    page.wait_for_selector("#train-form[data-ready='1']", state="attached")
+    picker = "#train-form .field[data-field='data.exclude'] select"
+    page.wait_for_function(
+        f"[...document.querySelector(\"{picker}\").options].some(o => o.value === 'exclusions/tiny-reviewed.csv')"
+    )
+    offered = page.eval_on_selector_all(f"{picker} option", "os => os.map(o => o.value)")
+    assert offered[0] == ""  # no list unless one is picked
+    assert {"exclusions/tiny-reviewed.csv", "exclusions/tiny-score0.90.csv"} <= set(offered)
+    page.select_option(picker, "exclusions/tiny-reviewed.csv")
+    page.click("#train-form [data-role='check']")
+    page.wait_for_function("document.getElementById('train-form').dataset.result")
+    # The check accepts the pick or refuses another field; never the exclusion list.
+    assert page.get_attribute("#train-form", "data-error-field") != "data.exclude"
+    assert page.errors == []

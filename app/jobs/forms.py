@@ -62,7 +62,7 @@ NAME_HELP = "letters, digits, '.', '_', '-' (up to 80), starting with a letter o
 class FormField:
     path: str  # dotted path in the config: "optim.epochs"
     label: str
-    kind: str  # int | float | bool | choice | text | recordings | checkpoint | numbers
+    kind: str  # int | float | bool | choice | text | recordings | checkpoint | exclusions | numbers
     default: Any
     help: str
     section: str  # first path component ("" for top-level fields)
@@ -137,7 +137,9 @@ def _widget(path: str, tp: Any) -> tuple[str, tuple[Any, ...] | None, bool, int 
         if args and all(a is float for a in args):
             return "numbers", None, nullable, len(args)
     if tp is Path:
-        return ("checkpoint" if path == "checkpoint" else "text"), None, nullable, None
+        # Exclusion lists are the audit page's exports below the runs folder: offered as a pick.
+        kind = {"checkpoint": "checkpoint", "data.exclude": "exclusions"}.get(path, "text")
+        return kind, None, nullable, None
     if tp in (bool, int, float):
         return tp.__name__, None, nullable, None
     return "text", None, nullable, None

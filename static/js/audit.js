@@ -222,6 +222,7 @@ async function exportList() {
       `train with <span class="mono">ledpretext train --exclude RUNS/${escape(result.id)} …</span>`;
     out.dataset.rows = String(result.rows);
     out.dataset.id = result.id;
+    emit("exclusions"); // the Train form offers the new list
   } catch (err) {
     out.textContent = err.message;
     setStatus(err.message, true);

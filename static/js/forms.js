@@ -41,6 +41,11 @@ function inputFor(field, options, id) {
       for (const c of options.checkpoints || []) select.append(el("option", { value: c.id, text: `${c.id} · epoch ${c.epoch} · ${c.loss}` }));
       return select;
     }
+    case "exclusions": {
+      const select = el("select", { id });
+      fillExclusions(select, options.exclusions || [], value);
+      return select;
+    }
     case "recordings": {
       const list = el("div", { class: "checklist", id, role: "group" });
       const ids = options.recordings || [];
@@ -58,6 +63,17 @@ function inputFor(field, options, id) {
   }
 }
 
+// The exclusion lists the audit page exported (ids below the runs folder), keeping `chosen`.
+export function fillExclusions(select, lists, chosen = select.value) {
+  select.innerHTML = "";
+  select.append(el("option", { value: "", text: lists.length ? "(none)" : "(none: export one on the Audit page)" }));
+  for (const x of lists) {
+    select.append(el("option", { value: x.id, text: `${x.id} · ${x.rows} rows · ${x.recordings.join(", ")}` }));
+  }
+  if (chosen && ![...select.options].some((o) => o.value === chosen)) select.append(el("option", { value: chosen, text: chosen }));
+  select.value = chosen ?? "";
+}
+
 // Build the sections and fields of `schema` into `container`; returns a handle to read and mark it.
 export function buildForm(container, schema, options = {}) {
   container.innerHTML = "";
@@ -67,7 +83,7 @@ export function buildForm(container, schema, options = {}) {
     const grid = el("div", { class: "field-grid" });
     for (const field of section.fields) {
       const id = prefix + field.path.replaceAll(".", "-");
-      const wide = field.kind === "recordings" || field.kind === "checkpoint";
+      const wide = ["recordings", "checkpoint", "exclusions"].includes(field.kind);
       const wrap = el("div", { class: `field${wide ? " wide" : ""}${field.kind === "bool" ? " bool" : ""}`, dataset: { field: field.path, kind: field.kind } });
       wrap.append(
         el("label", { for: id }, el("b", { text: labelOf(field) }), " ", el("code", { text: field.path })),
@@ -105,6 +121,7 @@ function readValue(wrap, field) {
     }
     case "choice":
     case "checkpoint":
+    case "exclusions":
       return input.value === "" && field.nullable ? null : input.value;
     default:
       return input.value === "" && field.nullable ? null : input.value;

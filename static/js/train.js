@@ -2,7 +2,7 @@
 // /api/jobs/{train,eval}; a refusal shows next to the field it names and starts nothing.
 
 import { ApiError, getJSON } from "./api.js";
-import { buildForm, clearErrors, markError, readForm, setValue } from "./forms.js";
+import { buildForm, clearErrors, fillExclusions, markError, readForm, setValue } from "./forms.js";
 import { emit, on, state } from "./state.js";
 
 const forms = {}; // kind -> {form, handle}
@@ -62,12 +62,27 @@ async function submit(kind, launch) {
   }
 }
 
+// Exclusion lists written by the audit page; none yet (or no audit store) is an empty list.
+async function exclusionLists() {
+  try {
+    return await getJSON("audit/exclusions");
+  } catch {
+    return [];
+  }
+}
+
+async function refreshExclusions() {
+  const select = forms.train?.form.querySelector('.field[data-field="data.exclude"] select');
+  if (select) fillExclusions(select, await exclusionLists());
+}
+
 async function setup(kind, elementId) {
   const form = document.getElementById(elementId);
-  const schema = await getJSON(`jobs/forms/${kind}`);
+  const [schema, exclusions] = await Promise.all([getJSON(`jobs/forms/${kind}`), exclusionLists()]);
   const handle = buildForm(form.querySelector('[data-role="fields"]'), schema, {
     recordings: state.recordings,
     checkpoints: state.checkpoints,
+    exclusions,
   });
   form.querySelector('[data-role="config-name"]').textContent = schema.config;
   form.querySelector('[data-role="name-help"]').textContent = schema.name_help;
@@ -120,6 +135,10 @@ function refreshChoices() {
 }
 
 on("catalog", refreshChoices);
+on("exclusions", refreshExclusions);
+on("tab", (name) => {
+  if (name === "train") refreshExclusions();
+});
 on("evaluate", prefillEval);
 
 export async function initLaunch() {
