@@ -15,6 +15,7 @@ from typing import Annotated, Any, Literal, Union
 
 import tyro
 
+from ledpretext.audit.run import AuditConfig
 from ledpretext.configio import from_dict
 from ledpretext.errors import ConfigError, LedpretextError
 from ledpretext.evaluate import EvalConfig
@@ -30,12 +31,18 @@ def synth(
     out: Annotated[Path, tyro.conf.Positional],
     config: Annotated[SynthConfig, tyro.conf.OmitArgPrefixes],
 ) -> None:
-    """Generate a synthetic two-robot recording (MCAP) with the paper's LED layout."""
-    from ledpretext.synth import generate
+    """Generate a synthetic two-robot recording (MCAP) with the paper's LED layout.
+
+    The renderer's truth per frame (and what any injected fault changed) goes beside it as
+    <stem>.truth.parquet.
+    """
+    from ledpretext.synth import generate, truth_path
 
     truth = generate(config, out)
+    truth.to_parquet(truth_path(out), index=False)
     visible = float(truth["visible"].mean()) if len(truth) else 0.0
     print(f"wrote {out}: {len(truth)} frame rows, {visible:.1%} with the peer visible")
+    print(f"wrote {truth_path(out)}: the truth per frame row")
 
 
 def info(recording: Annotated[Path, tyro.conf.Positional], rebuild_index: bool = False) -> None:
@@ -51,14 +58,26 @@ def info(recording: Annotated[Path, tyro.conf.Positional], rebuild_index: bool =
 Flat = tyro.conf.arg(name="")
 
 
-def train(config: Annotated[TrainConfig, Flat]) -> None:
+def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> None:
     """Train a Pretext (LED labels only) or Upperbound (u, v, psi labels) model.
 
     `--config-file FILE` (first, a JSON TrainConfig as the dashboard's jobs write it) gives the
     defaults; flags after it override them.
+
+    Args:
+        config: The training config.
+        exclude: Exclusion list of frames to leave out of training and validation (as
+            `ledpretext audit-export` writes it; same as --data.exclude).
     """
+    from ledpretext.data import read_exclusions
     from ledpretext.train import train as run_training
 
+    if exclude is not None:
+        config.data.exclude = exclude
+    if config.data.exclude is not None:
+        listed = read_exclusions(config.data.exclude)
+        names = sorted({name for name, _ in listed})
+        print(f"exclusion list {config.data.exclude}: {len(listed)} rows of {', '.join(names)}")
     best = run_training(config)
     print(f"best checkpoint: {best}")
 
@@ -78,6 +97,56 @@ def eval(config: Annotated[EvalConfig, Flat]) -> None:  # noqa: A001
         f"[{summary['E_psi_median_lo']:.1f}, {summary['E_psi_median_hi']:.1f}], "
         f"LED AUC {summary['led_auc']:.3f}"
     )
+
+
+def audit(
+    recording: Annotated[Path, tyro.conf.Positional],
+    config: Annotated[AuditConfig, tyro.conf.OmitArgPrefixes],
+) -> None:
+    """Audit a recording's labels: LED labels, LED/camera clock offset, mocap, projection, data.
+
+    Findings go to the SQLite store (--store), where the dashboard's Audit page reviews them.
+
+    Args:
+        recording: The recording (*.mcap) to audit.
+    """
+    from ledpretext.audit.run import format_result, run_audit
+
+    run_id, result = run_audit(recording, config)
+    print(format_result(run_id, config.store, recording, result))
+
+
+def audit_export(
+    recording: Annotated[Path, tyro.conf.Positional],
+    out: Path,
+    store: Path = Path("runs/ledpretext.sqlite"),
+    mode: Literal["reviewed", "score"] = "reviewed",
+    min_score: float = 0.5,
+    kinds: tuple[str, ...] = (),
+    include_unsure: bool = False,
+) -> None:
+    """Write an exclusion list (for `ledpretext train --exclude`) from a recording's audit.
+
+    Args:
+        recording: The audited recording (a path or its file name).
+        out: The exclusion list to write (CSV: recording,row).
+        store: The SQLite store the audit wrote.
+        mode: "reviewed": rows reviewed 'bad label'; "score": rows with a finding of the latest
+            audit scoring at least MIN_SCORE, unless reviewed 'fine' (plus the reviewed-bad ones).
+        min_score: Score bound of the "score" mode.
+        kinds: Only findings of these kinds (default: all).
+        include_unsure: Also rows reviewed 'unsure'.
+    """
+    from ledpretext.audit import AuditStore, ExclusionRule, write_exclusion_list
+    from ledpretext.errors import ConfigError
+
+    if not Path(store).is_file():
+        raise ConfigError(f"no audit store at {store}: run `ledpretext audit` first", "store")
+    rule = ExclusionRule(mode, min_score, kinds, include_unsure)
+    name = Path(recording).name
+    rows = AuditStore(store).excluded_rows(name, rule)
+    write_exclusion_list(out, [(name, r) for r in rows], [f"{name}: {rule.describe()}"])
+    print(f"wrote {out}: {len(rows)} rows of {name} ({rule.describe()})")
 
 
 def serve(
@@ -242,6 +311,8 @@ COMMANDS: dict[str, Callable[..., None]] = {
     "info": info,
     "train": train,
     "eval": eval,
+    "audit": audit,
+    "audit-export": audit_export,
     "serve": serve,
     "render-video": render_video,
     "import": import_,

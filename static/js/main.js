@@ -12,6 +12,7 @@ import { setPlotEvals } from "./plots.js";
 import { initLaunch } from "./train.js";
 import { initJobs } from "./jobs.js";
 import "./compare.js";
+import "./audit.js";
 
 const recordingSelect = document.getElementById("recording");
 const cameraSelect = document.getElementById("camera");
@@ -217,6 +218,20 @@ ledSelect.addEventListener("change", () => {
 document.querySelectorAll(".tabs button").forEach((b) => b.addEventListener("click", () => selectTab(b.dataset.tab)));
 
 on("row", writeHash);
+// Show exactly these overlays (and this LED channel), as a finding on the audit page asks.
+function applyView({ overlays, led }) {
+  if (overlays) {
+    state.overlays = new Set(overlays);
+    document.querySelectorAll("#overlays input[data-overlay]").forEach((box) => {
+      box.checked = state.overlays.has(box.dataset.overlay);
+    });
+  }
+  if (led && state.recordingInfo?.led_names.includes(led)) {
+    state.led = led;
+    ledSelect.value = led;
+  }
+}
+
 on("select-tab", selectTab);
 on("catalog-refresh", () => refreshCatalog().catch((err) => setStatus(err.message, true)));
 on("open-checkpoint", async (id) => {
@@ -226,9 +241,13 @@ on("open-checkpoint", async (id) => {
   checkpointSelect.value = id;
   if (state.recording) await loadTimeline(currentRow());
 });
-on("open", async ({ recording, row, camera, peer, checkpoint }) => {
+on("open", async ({ recording, row, camera, peer, checkpoint, overlays, led }) => {
   selectTab("viewer");
   await selectRecording(recording, { camera, peer, row, checkpoint: checkpoint ?? state.checkpoint });
+  if (overlays || led) {
+    applyView({ overlays, led });
+    emit("view");
+  }
 });
 
 main();
