@@ -510,7 +510,7 @@ def test_loopback_needs_no_token_but_a_loopback_host_name(
 def test_cli_render_video_and_serve_settings(
     site: Site, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
-    from ledpretext.cli import main
+    from app.cli import main
 
     out = tmp_path / "video"
     code = main(["render-video", str(site.data / site.recording), "--checkpoint",
