@@ -74,12 +74,21 @@ def dropouts(minutes: float) -> tuple[tuple[float, float], ...]:
 
 
 def synth_configs(
-    minutes: float, size: tuple[int, int], seed: int
+    minutes: float, size: tuple[int, int], seed: int, led_period_s: float = 1.0
 ) -> tuple[SynthConfig, SynthConfig]:
     faults = FaultConfig(
         flip_led_share=FLIP_SHARE, led_delay_s=INJECTED_DELAY_S, mocap_dropouts=dropouts(minutes)
     )
-    base = SynthConfig(minutes=minutes, seed=seed, width=size[0], height=size[1], led_jitter_s=1.5)
+    # LEDs re-randomize every second as in the Table I benchmark (the recipe's data, docs/method.md),
+    # each change up to 0.4 periods off the frame clock.
+    base = SynthConfig(
+        minutes=minutes,
+        seed=seed,
+        width=size[0],
+        height=size[1],
+        led_period_s=led_period_s,
+        led_jitter_s=0.4 * led_period_s,
+    )
     return dataclasses.replace(base, faults=faults), base
 
 
@@ -300,6 +309,9 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=None, help="override the recording length")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument(
+        "--led-period", type=float, default=1.0, help="LED re-randomization period [s]"
+    )
+    parser.add_argument(
         "--oracle",
         type=float,
         default=0.0,
@@ -316,8 +328,9 @@ def main() -> int:
     device = resolve_device("auto")
 
     # (a) the faulty recording and its clean twin
-    faulty_cfg, clean_cfg = synth_configs(minutes, setting["size"], args.seed)
-    tag = f"{minutes:g}min_seed{args.seed}"  # cached recordings are per length and seed
+    faulty_cfg, clean_cfg = synth_configs(minutes, setting["size"], args.seed, args.led_period)
+    # cached recordings are per length, seed and LED period
+    tag = f"{minutes:g}min_seed{args.seed}_led{args.led_period:g}s"
     faulty, clean = out / "data" / f"faulty_{tag}.mcap", out / "data" / f"clean_{tag}.mcap"
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
         truth, _ = pool.map(_generate, [(faulty_cfg, faulty), (clean_cfg, clean)])

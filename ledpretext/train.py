@@ -79,13 +79,11 @@ class OptimConfig:
     warmup_epochs: float = 1.0  # linear warm-up from 0, then cosine decay to `min_lr_ratio * lr`
     min_lr_ratio: float = 0.05  # where the cosine decay ends, as a share of lr
     grad_clip: float = 1.0  # max global gradient norm; 0 disables
-    # Pretext only (docs/method.md, "Restart at chance"): a run whose validation loss is still at
-    # chance, above `chance_ratio` x ln 2 / n, after `restart_epochs` epochs starts again from
-    # fresh weights (seed + 1000 x attempt), at most `restarts` times. 0 restart_epochs = never;
-    # runs of restart_epochs epochs or fewer never restart.
-    restart_epochs: int = 2
-    restarts: int = 2
-    chance_ratio: float = 0.95
+    # Restart at chance (pretext only, docs/method.md): after `restart_epochs` epochs, a run whose
+    # validation loss is still above `chance_ratio` x ln 2 / n starts again from fresh weights.
+    restart_epochs: int = 2  # when to check; 0 = never (nor in runs this short or shorter)
+    restarts: int = 2  # fresh starts at most, each with seed + 1000 x attempt
+    chance_ratio: float = 0.95  # "still at chance": validation loss above this x ln 2 / n
 
 
 def recipe_model() -> ModelConfig:
