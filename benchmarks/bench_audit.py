@@ -309,6 +309,13 @@ def main() -> int:
     parser.add_argument("--minutes", type=float, default=None, help="override the recording length")
     parser.add_argument("--seed", type=int, default=11)
     parser.add_argument(
+        "--checkpoint",
+        type=Path,
+        default=None,
+        help="audit with this model instead of fold models (e.g. a Table I Pretext checkpoint: "
+        "trained on other rooms, so every row is held out)",
+    )
+    parser.add_argument(
         "--led-period", type=float, default=1.0, help="LED re-randomization period [s]"
     )
     parser.add_argument(
@@ -342,7 +349,11 @@ def main() -> int:
         checkpoints, notes = [], [f"oracle predictions (LED logit noise {args.oracle:g})"]
         predictions = oracle_predictions(truth, LED_NAMES, args.oracle, args.seed)
     else:
-        checkpoints = audit_models(faulty, base, setting, args.seed, args.folds, out / "runs")
+        checkpoints = (
+            [args.checkpoint]
+            if args.checkpoint
+            else audit_models(faulty, base, setting, args.seed, args.folds, out / "runs")
+        )
         print(f"(b) {len(checkpoints)} model(s), {time.perf_counter() - started:.0f} s", flush=True)
         with Recording.open(faulty) as rec:
             predictions, notes = predict_rows(rec, checkpoints, device=device)
@@ -376,7 +387,7 @@ def main() -> int:
     )
     errors = {}
     if args.oracle == 0:
-        without = checkpoints[0] if args.folds == 1 else trained(base)
+        without = checkpoints[0] if args.folds == 1 and not args.checkpoint else trained(base)
         with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
         errors = {
             "without": split_errors(without, clean, base.data.split, device),

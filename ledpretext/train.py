@@ -79,9 +79,10 @@ class OptimConfig:
     warmup_epochs: float = 1.0  # linear warm-up from 0, then cosine decay to `min_lr_ratio * lr`
     min_lr_ratio: float = 0.05  # where the cosine decay ends, as a share of lr
     grad_clip: float = 1.0  # max global gradient norm; 0 disables
-    # Restart at chance (pretext only, docs/method.md): after `restart_epochs` epochs, a run whose
-    # validation loss is still above `chance_ratio` x ln 2 / n starts again from fresh weights.
-    restart_epochs: int = 2  # when to check; 0 = never (nor in runs this short or shorter)
+    # Restart at chance (pretext only, docs/method.md): at the end of the first epoch past
+    # `restart_steps` steps, a run whose validation loss is still above `chance_ratio` x ln 2 / n
+    # starts again from fresh weights (not if that epoch is the last).
+    restart_steps: int = 500  # when to check, in optimizer steps; 0 = never
     restarts: int = 2  # fresh starts at most, each with seed + 1000 x attempt
     chance_ratio: float = 0.95  # "still at chance": validation loss above this x ln 2 / n
 
@@ -141,7 +142,7 @@ class TrainConfig:
             raise ConfigError(f"must be > 0, got {o.lr}", field="optim.lr")
         if o.warmup_epochs < 0:
             raise ConfigError(f"must be >= 0, got {o.warmup_epochs}", field="optim.warmup_epochs")
-        for name in ("restart_epochs", "restarts"):
+        for name in ("restart_steps", "restarts"):
             if getattr(o, name) < 0:
                 raise ConfigError(f"must be >= 0, got {getattr(o, name)}", field=f"optim.{name}")
         if not 0 < o.chance_ratio <= 1:
@@ -413,7 +414,8 @@ def train(config: TrainConfig) -> Path:
         best = min(best, selection)
         _log_epoch(run_dir, stats)
         epoch += 1
-        if attempt < config.optim.restarts and at_chance(config, stats, len(robot.leds)):
+        steps = max(1, len(train_set) // config.optim.batch_size)
+        if attempt < config.optim.restarts and at_chance(config, stats, len(robot.leds), steps):
             attempt += 1
             chance = math.log(2) / len(robot.leds)
             seed = attempt_seed(config.seed, attempt)
@@ -438,20 +440,26 @@ def attempt_seed(seed: int, attempt: int) -> int:
     return seed + 1000 * attempt
 
 
-def at_chance(config: TrainConfig, stats: dict[str, Any], n_leds: int) -> bool:
-    """Whether a pretext run is still at the loss of an uninformed model after `restart_epochs`.
+def restart_epoch(config: OptimConfig, steps_per_epoch: int) -> int:
+    """The epoch after which a run is judged: the first to end past `restart_steps` steps."""
+    return max(1, math.ceil(config.restart_steps / steps_per_epoch))
+
+
+def at_chance(
+    config: TrainConfig, stats: dict[str, Any], n_leds: int, steps_per_epoch: int
+) -> bool:
+    """Whether a pretext run is still at the loss of an uninformed model when it is judged.
 
     An LED map that knows nothing predicts 1/2 wherever P_n points, so with W normalized over
-    the LEDs the paper's loss is ln 2 / n. The runs that learned left it within two epochs (val
-    loss 0.72-0.74 x chance); one that had not by then never did in ten (docs/method.md).
+    the LEDs the paper's loss is ln 2 / n. The benchmark runs that learned left it within 550
+    steps (val loss 0.72-0.74 x chance); one that had not by then never did (docs/method.md).
     """
     o = config.optim
-    if config.loss.kind != "pretext" or not 0 < o.restart_epochs < o.epochs:
-        return False  # a run no longer than restart_epochs has nothing left to restart into
-    if "val_loss" not in stats:
+    if config.loss.kind != "pretext" or o.restart_steps == 0 or "val_loss" not in stats:
         return False
-    if stats["epoch"] != o.restart_epochs:
-        return False
+    judged = restart_epoch(o, steps_per_epoch)
+    if judged >= o.epochs or stats["epoch"] != judged:
+        return False  # not now, or nothing left to restart into
     return stats["val_loss"] > o.chance_ratio * math.log(2) / n_leds
 
 

@@ -25,6 +25,7 @@ from ledpretext.train import (
     TrainConfig,
     at_chance,
     learning_rate,
+    restart_epoch,
     train,
 )
 
@@ -129,7 +130,7 @@ def test_a_run_still_at_chance_restarts_from_fresh_weights(
     config = tiny_config(tiny_recording, tmp_path / "run")
     # Every loss counts as chance here: the run restarts once after its first epoch, then goes on.
     config.optim = OptimConfig(
-        epochs=2, batch_size=16, lr=3e-3, restart_epochs=1, restarts=1, chance_ratio=0.01
+        epochs=2, batch_size=16, lr=3e-3, restart_steps=1, restarts=1, chance_ratio=0.01
     )
     train(config)
     rows = read_metrics(tmp_path / "run")
@@ -145,17 +146,19 @@ def test_a_run_still_at_chance_restarts_from_fresh_weights(
     assert len(read_metrics(tmp_path / "run")) == 3
 
 
-def test_the_chance_test_reads_the_paper_loss_at_the_restart_epoch() -> None:
-    config = TrainConfig(optim=OptimConfig(epochs=10, restart_epochs=2, chance_ratio=0.95))
+def test_the_chance_test_reads_the_paper_loss_at_the_first_epoch_past_restart_steps() -> None:
+    config = TrainConfig(optim=OptimConfig(epochs=10, restart_steps=500, chance_ratio=0.95))
     chance = math.log(2) / 4
-    assert at_chance(config, {"epoch": 2, "val_loss": chance}, 4)
-    assert not at_chance(config, {"epoch": 2, "val_loss": 0.9 * chance}, 4)  # it left chance
-    assert not at_chance(config, {"epoch": 1, "val_loss": chance}, 4)  # too early to tell
-    assert not at_chance(config, {"epoch": 2}, 4)  # no validation split: nothing to judge by
+    assert restart_epoch(config.optim, 273) == 2 and restart_epoch(config.optim, 40) == 13
+    assert at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 273)
+    assert not at_chance(config, {"epoch": 2, "val_loss": 0.9 * chance}, 4, 273)  # it left
+    assert not at_chance(config, {"epoch": 1, "val_loss": chance}, 4, 273)  # too early to tell
+    assert not at_chance(config, {"epoch": 2}, 4, 273)  # no validation split: nothing to judge by
+    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 40)  # 80 steps: too early
     config.optim.epochs = 2  # nothing left to restart into
-    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4)
+    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 273)
     config.optim.epochs, config.loss.kind = 10, "upperbound"  # ln 2 / n is the pretext's chance
-    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4)
+    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 273)
 
 
 def test_upperbound_trains_on_pose_labels(tiny_recording: Path, tmp_path: Path) -> None:
