@@ -5,18 +5,21 @@ leaving their findings out of training help?
     python benchmarks/bench_audit.py            # CPU budget: 20-minute recording, recipe training
     python benchmarks/bench_audit.py --folds 1  # one model; its training rows are predicted in-sample
     python benchmarks/bench_audit.py --quick --oracle 1.5  # no training: a stand-in model (below)
+    python benchmarks/bench_audit.py --no-retrain --checkpoint CKPT  # audit with a given model
 
 (a) generates a faulty recording (5% of LED labels flipped, LED messages delayed by 300 ms, three
     mocap dropouts) and its clean twin (same seed: the same frames, the true labels); LED changes
     come at random phases to the frames (`led_jitter_s`), as a robot's own timer does
 (b) trains Pretext models on the faulty recording with the project's recipe (`TrainConfig`
     defaults); with --folds 2 two models on alternating time blocks of its training split, so every
-    row is predicted by a model that did not train on it (confident learning's cross-fitting)
+    row is predicted by a model that did not train on it (confident learning's cross-fitting);
+    `--checkpoint` uses given models instead (a Table I Pretext, trained on other rooms)
 (c) runs every audit and prints: recall and precision of the flipped labels on visible, facing LEDs,
     the clock offset against the injected one, the mocap dropouts found, and the findings on the
     clean twin (same predictions, since the frames are the same: every finding there is false)
 (d) trains again with the exported exclusion list (rows with a finding scoring >= 0.5) and prints
-    E_uv / E_psi of both models on the test split of the clean twin, side by side
+    E_uv / E_psi of both models on the test split of the clean twin, side by side (`--no-retrain`
+    skips it)
 
 `--oracle SPREAD` skips (b) and (d): the predictions are the renderer's truth plus noise (LED
 logits +-2.5 with Gaussian noise of that std, presence from the peer's drawn pixels, positions
@@ -74,20 +77,20 @@ def dropouts(minutes: float) -> tuple[tuple[float, float], ...]:
 
 
 def synth_configs(
-    minutes: float, size: tuple[int, int], seed: int, led_period_s: float = 1.0
+    minutes: float, size: tuple[int, int], seed: int, led_period_s: float = 5.0
 ) -> tuple[SynthConfig, SynthConfig]:
     faults = FaultConfig(
         flip_led_share=FLIP_SHARE, led_delay_s=INJECTED_DELAY_S, mocap_dropouts=dropouts(minutes)
     )
-    # LEDs re-randomize every second as in the Table I benchmark (the recipe's data, docs/method.md),
-    # each change up to 0.4 periods off the frame clock.
+    # LEDs re-randomize every 5 s as the paper's robots do, each change up to 0.3 periods off the
+    # frame clock; the LED-label audit pools the frames of one LED message, so the period matters.
     base = SynthConfig(
         minutes=minutes,
         seed=seed,
         width=size[0],
         height=size[1],
         led_period_s=led_period_s,
-        led_jitter_s=0.4 * led_period_s,
+        led_jitter_s=0.3 * led_period_s,
     )
     return dataclasses.replace(base, faults=faults), base
 
@@ -311,18 +314,22 @@ def main() -> int:
     parser.add_argument(
         "--checkpoint",
         type=Path,
+        nargs="+",
         default=None,
-        help="audit with this model instead of fold models (e.g. a Table I Pretext checkpoint: "
+        help="audit with these models instead of fold models (e.g. a Table I Pretext checkpoint: "
         "trained on other rooms, so every row is held out)",
     )
     parser.add_argument(
-        "--led-period", type=float, default=1.0, help="LED re-randomization period [s]"
+        "--led-period", type=float, default=5.0, help="LED re-randomization period [s]"
     )
     parser.add_argument(
         "--oracle",
         type=float,
         default=0.0,
         help="LED logit noise of a stand-in model (no training)",
+    )
+    parser.add_argument(
+        "--no-retrain", action="store_true", help="skip (d), the training with the exclusion list"
     )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/audit"))
     args = parser.parse_args()
@@ -350,7 +357,7 @@ def main() -> int:
         predictions = oracle_predictions(truth, LED_NAMES, args.oracle, args.seed)
     else:
         checkpoints = (
-            [args.checkpoint]
+            list(args.checkpoint)
             if args.checkpoint
             else audit_models(faulty, base, setting, args.seed, args.folds, out / "runs")
         )
@@ -379,14 +386,18 @@ def main() -> int:
     leds = led_scores(index, truth, result.findings, names, held_out)
     mocap = dropouts_found(result.findings, faulty_cfg.faults.mocap_dropouts, START_NS, robots)
 
-    # (d) with and without the exclusion list
+    twin = clean_findings(clean_result.findings, truth)
     rule = ExclusionRule("score", 0.5)
     rows = store.excluded_rows(faulty.name, rule)
+    report(name, minutes, args.folds, time.perf_counter() - started, leds, result, mocap, twin,
+           notes)  # fmt: skip
+
+    # (d) with and without the exclusion list
     exclude = write_exclusion_list(
         out / "runs" / "exclude.csv", [(faulty.name, r) for r in rows], [rule.describe()]
     )
     errors = {}
-    if args.oracle == 0:
+    if args.oracle == 0 and not args.no_retrain:
         without = checkpoints[0] if args.folds == 1 and not args.checkpoint else trained(base)
         with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
         errors = {
@@ -395,9 +406,7 @@ def main() -> int:
         }
     elapsed = time.perf_counter() - started
 
-    twin = clean_findings(clean_result.findings, truth)
-    report(name, minutes, args.folds, elapsed, leds, result, mocap, twin, len(rows),
-           errors, notes)  # fmt: skip
+    report_training(len(rows), errors, elapsed)
     numbers = {
         "setting": name, "minutes": minutes, "folds": args.folds, "seconds": elapsed,
         "led": leds, "clock_offsets": result.summary.get("clock_offsets"), "mocap": mocap,
@@ -408,9 +417,7 @@ def main() -> int:
     return 0
 
 
-def report(
-    name, minutes, folds, elapsed, leds, result, mocap, clean, n_excluded, errors, notes
-) -> None:
+def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> None:
     def rp(d: dict) -> str:
         return f"recall {d['recall']:.2f} ({d['hits']}/{d['truth']}), precision {d['precision']:.2f} ({d['hits']}/{d['found']})"
 
@@ -436,9 +443,12 @@ def report(
         f"{clean['hidden_peer']} projected_inside where the peer is in view but hidden)"
     )
     for note in result.summary.get("notes", []) + notes:
-        print(f"note: {note}")
+        print(f"note: {note}", flush=True)
+
+
+def report_training(n_excluded: int, errors: dict, elapsed: float) -> None:
     if not errors:
-        print(f"\n(d) skipped (oracle predictions); the exclusion list has {n_excluded} rows")
+        print(f"\n(d) skipped; the exclusion list has {n_excluded} rows ({elapsed / 60:.1f} min)")
         return
     print(f"\ntraining without / with the exclusion list ({n_excluded} rows with a finding >= 0.5), "
           "test split of the clean twin:")  # fmt: skip
