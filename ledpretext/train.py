@@ -428,7 +428,15 @@ def train(config: TrainConfig) -> Path:
             model, optimizer, generator = _fresh(config, attempt, device)
             epoch, best = 0, math.inf
             _save_attempt(run_dir, attempt)
-            progress.phase("training", epoch=1, step=0, attempt=attempt)
+            # The new attempt's own clock: a watcher's ETA comes from its pace, not the lost one's.
+            progress.phase(
+                "training",
+                epoch=1,
+                step=0,
+                attempt=attempt,
+                start_epoch=0,
+                train_started=time.time(),
+            )
             continue
         _save(run_dir, model, config, robot, epoch, stats, optimizer, generator, best, improved)
     progress.phase("done", epoch=config.optim.epochs)

@@ -137,6 +137,7 @@ def test_a_run_still_at_chance_restarts_from_fresh_weights(
     assert [(m["attempt"], m["epoch"]) for m in rows] == [(0, 1), (1, 1), (1, 2)]
     assert rows[0]["train_loss"] != rows[1]["train_loss"]  # other weights, other batches
     assert json.loads((tmp_path / "run" / "attempt.json").read_text()) == {"attempt": 1}
+    assert json.loads((tmp_path / "run" / "progress.json").read_text())["attempt"] == 1
     saved = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert saved == ["epoch_001.safetensors", "epoch_002.safetensors"]
     assert load_checkpoint(tmp_path / "run" / "last.safetensors").epoch == 2
