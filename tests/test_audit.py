@@ -17,7 +17,7 @@ from ledpretext.audit import datafaults, leds, mocap, projection
 from ledpretext.audit.exclusions import format_exclusion_list, write_exclusion_list
 from ledpretext.audit.findings import KINDS, Finding
 from ledpretext.audit.labelnoise import auc, label_error_posterior, logit
-from ledpretext.audit.predictions import aligned, assign_models
+from ledpretext.audit.predictions import aligned, assign_models, ensemble_leds
 from ledpretext.audit.run import AuditConfig, audit_index
 from ledpretext.audit.store import AuditStore, ExclusionRule
 from ledpretext.data import read_exclusions
@@ -577,6 +577,17 @@ def test_store_shares_the_file_with_other_tables(tmp_path: Path) -> None:
     store.save_run(tmp_path / "x.mcap", sample_findings()[:1], started_at="t")
     with sqlite3.connect(path) as conn:
         assert conn.execute("SELECT state FROM job").fetchone()[0] == "running"
+
+
+def test_led_ensemble_is_the_mean_logit_of_the_models_that_predicted() -> None:
+    nan = np.nan
+    probs = np.array([[[0.9, 0.5], [nan, nan], [0.2, nan]], [[0.5, 0.5], [nan, nan], [nan, nan]]])
+    pooled = ensemble_leds(probs)  # (models 2, rows 3, LEDs 2)
+    logit_09 = np.log(0.9 / 0.1)
+    assert np.isclose(pooled[0, 0], 1 / (1 + np.exp(-logit_09 / 2)))  # 0.9 and 0.5 -> 0.75
+    assert pooled[0, 1] == 0.5
+    assert np.isnan(pooled[1]).all()  # no model predicted row 1 (undecodable frame)
+    assert np.isclose(pooled[2, 0], 0.2) and np.isnan(pooled[2, 1])  # one model: its own value
 
 
 def test_exclusion_list_round_trips_through_the_training_reader(tmp_path: Path) -> None:

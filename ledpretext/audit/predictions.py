@@ -118,17 +118,45 @@ def predict_rows(
     names = rec.led_names
     out = pd.DataFrame({"row": index["row"].to_numpy(), "held_out": held_out})
     columns = ["u_pred", "v_pred", "psi_pred", *(f"led_{k}_prob" for k in names), "p_peak"]
-    values = np.full((len(index), len(columns)), np.nan)
+    # Each model predicts the rows it did not train on (and the first one the rows none held out).
+    asked = ~np.stack([t.mask for t in trained])
+    asked[0] |= ~held_out
+    preds = np.full((len(ckpts), len(index), len(columns)), np.nan)
     notes = [f"{p}: {t.note}" for p, t in zip(checkpoints, trained, strict=True)]
-    bar = tqdm(total=len(index), desc="predict", unit="row", disable=not progress, leave=False)
+    bar = tqdm(
+        total=int(asked.sum()), desc="predict", unit="row", disable=not progress, leave=False
+    )
     for k, ckpt in enumerate(ckpts):
-        rows = np.flatnonzero(model_of_row == k)
+        rows = np.flatnonzero(asked[k])
         if len(rows):
-            values[rows] = _predict(rec, ckpt, rows, device, batch_size, bar)
+            preds[k, rows] = _predict(rec, ckpt, rows, device, batch_size, bar)
     bar.close()
+    # Position, heading and presence from one model: two models' peaks may sit on different parts
+    # of the robot, and their average on neither. LED probabilities pool every model that held the
+    # row out (docs/audits.md): the label audit's precision is limited by the model's own errors.
+    values = preds[model_of_row, np.arange(len(index))]
+    leds = slice(3, 3 + len(names))
+    values[:, leds] = ensemble_leds(preds[:, :, leds])
+    if len(ckpts) > 1:
+        pooled = asked.sum(axis=0)
+        notes.append(
+            f"LED probabilities: mean logit of {pooled.min()}-{pooled.max()} models per row "
+            f"({np.mean(pooled > 1):.0%} of rows from more than one)"
+        )
     for j, column in enumerate(columns):
         out[column] = values[:, j]
     return out, notes
+
+
+def ensemble_leds(probs: np.ndarray) -> np.ndarray:
+    """(models, rows, n) LED probabilities, NaN where a model did not predict -> (rows, n): the
+    sigmoid of the mean logit of the models that did (NaN where none did)."""
+    p = np.clip(probs, 1e-6, 1 - 1e-6)
+    logit = np.log(p) - np.log1p(-p)
+    known = np.isfinite(logit)
+    count = known.sum(axis=0)
+    mean = np.where(known, logit, 0.0).sum(axis=0) / np.maximum(count, 1)
+    return np.where(count > 0, 1.0 / (1.0 + np.exp(-mean)), np.nan)
 
 
 def _predict(
