@@ -84,7 +84,7 @@ class OptimConfig:
     # starts again from fresh weights (not if that epoch is the last).
     restart_steps: int = 500  # when to check, in optimizer steps; 0 = never
     restarts: int = 2  # fresh starts at most, each with seed + 1000 x attempt
-    chance_ratio: float = 0.95  # "still at chance": validation loss above this x ln 2 / n
+    chance_ratio: float = 0.97  # "still at chance": best validation loss above this x ln 2 / n
 
 
 def recipe_model() -> ModelConfig:
@@ -415,12 +415,15 @@ def train(config: TrainConfig) -> Path:
         _log_epoch(run_dir, stats)
         epoch += 1
         steps = max(1, len(train_set) // config.optim.batch_size)
-        if attempt < config.optim.restarts and at_chance(config, stats, len(robot.leds), steps):
+        best_val = best if "val_loss" in stats else None
+        if attempt < config.optim.restarts and at_chance(
+            config, epoch, best_val, len(robot.leds), steps
+        ):
             attempt += 1
             chance = math.log(2) / len(robot.leds)
             seed = attempt_seed(config.seed, attempt)
             tqdm.write(
-                f"epoch {epoch}: validation loss {stats['val_loss']:.4f} is still at chance "
+                f"epoch {epoch}: best validation loss {best_val:.4f} is still at chance "
                 f"(ln 2 / n = {chance:.4f}): starting again from fresh weights, attempt "
                 f"{attempt + 1} (seed {seed})"
             )
@@ -454,21 +457,23 @@ def restart_epoch(config: OptimConfig, steps_per_epoch: int) -> int:
 
 
 def at_chance(
-    config: TrainConfig, stats: dict[str, Any], n_leds: int, steps_per_epoch: int
+    config: TrainConfig, epoch: int, best_val_loss: float | None, n_leds: int, steps_per_epoch: int
 ) -> bool:
     """Whether a pretext run is still at the loss of an uninformed model when it is judged.
 
     An LED map that knows nothing predicts 1/2 wherever P_n points, so with W normalized over
     the LEDs the paper's loss is ln 2 / n. The benchmark runs that learned left it within 550
     steps (val loss 0.72-0.74 x chance); one that had not by then never did (docs/method.md).
+    The best validation loss of the attempt so far is judged, not the last: a run that has left
+    chance may wobble back toward it for an epoch while the learning rate is high.
     """
     o = config.optim
-    if config.loss.kind != "pretext" or o.restart_steps == 0 or "val_loss" not in stats:
+    if config.loss.kind != "pretext" or o.restart_steps == 0 or best_val_loss is None:
         return False
     judged = restart_epoch(o, steps_per_epoch)
-    if judged >= o.epochs or stats["epoch"] != judged:
+    if judged >= o.epochs or epoch != judged:
         return False  # not now, or nothing left to restart into
-    return stats["val_loss"] > o.chance_ratio * math.log(2) / n_leds
+    return best_val_loss > o.chance_ratio * math.log(2) / n_leds
 
 
 def _fresh(

@@ -148,18 +148,18 @@ def test_a_run_still_at_chance_restarts_from_fresh_weights(
 
 
 def test_the_chance_test_reads_the_paper_loss_at_the_first_epoch_past_restart_steps() -> None:
-    config = TrainConfig(optim=OptimConfig(epochs=10, restart_steps=500, chance_ratio=0.95))
+    config = TrainConfig(optim=OptimConfig(epochs=10, restart_steps=500, chance_ratio=0.97))
     chance = math.log(2) / 4
     assert restart_epoch(config.optim, 273) == 2 and restart_epoch(config.optim, 40) == 13
-    assert at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 273)
-    assert not at_chance(config, {"epoch": 2, "val_loss": 0.9 * chance}, 4, 273)  # it left
-    assert not at_chance(config, {"epoch": 1, "val_loss": chance}, 4, 273)  # too early to tell
-    assert not at_chance(config, {"epoch": 2}, 4, 273)  # no validation split: nothing to judge by
-    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 40)  # 80 steps: too early
+    assert at_chance(config, 2, chance, 4, 273)
+    assert not at_chance(config, 2, 0.9 * chance, 4, 273)  # it left chance
+    assert not at_chance(config, 1, chance, 4, 273)  # too early to tell
+    assert not at_chance(config, 2, None, 4, 273)  # no validation split: nothing to judge by
+    assert not at_chance(config, 2, chance, 4, 40)  # 80 steps: too early
     config.optim.epochs = 2  # nothing left to restart into
-    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 273)
+    assert not at_chance(config, 2, chance, 4, 273)
     config.optim.epochs, config.loss.kind = 10, "upperbound"  # ln 2 / n is the pretext's chance
-    assert not at_chance(config, {"epoch": 2, "val_loss": chance}, 4, 273)
+    assert not at_chance(config, 2, chance, 4, 273)
 
 
 def test_upperbound_trains_on_pose_labels(tiny_recording: Path, tmp_path: Path) -> None:
