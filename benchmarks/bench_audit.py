@@ -45,10 +45,11 @@ import numpy as np
 import pandas as pd
 import torch
 
-from ledpretext.audit import AuditConfig, AuditStore, ExclusionRule, audit_index
+from ledpretext.audit import AuditConfig, AuditStore, ExclusionRule
 from ledpretext.audit.exclusions import write_exclusion_list
 from ledpretext.audit.leds import lone_visible
 from ledpretext.audit.predictions import predict_rows
+from ledpretext.audit.run import audit_recording
 from ledpretext.checkpoint import load_checkpoint
 from ledpretext.configio import to_dict
 from ledpretext.data import DataConfig, SplitConfig, load_frames, split_index
@@ -287,18 +288,12 @@ def audit_models(
 def audit(path: Path, predictions: pd.DataFrame, config: AuditConfig) -> tuple:
     """(c) Every audit of one recording; returns the result and its index."""
     with Recording.open(path) as rec:
-        robots = sorted(rec.robots)
-        result = audit_index(
+        return (
+            audit_recording(rec, predictions, config),
             rec.index,
-            led_names=rec.led_names,
-            led_events={r: rec.led_events(r) for r in robots},
-            poses={r: rec.poses(r) for r in robots},
-            cameras=rec.cameras,
-            predictions=predictions,
-            read_jpeg=rec.jpeg,
-            config=config,
+            rec.led_names,
+            sorted(rec.robots),
         )
-        return result, rec.index, rec.led_names, robots
 
 
 def main() -> int:

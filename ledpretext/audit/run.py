@@ -191,6 +191,23 @@ def _model_audits(
     return findings, notes
 
 
+def audit_recording(
+    rec: Recording, predictions: pd.DataFrame | None, config: AuditConfig
+) -> AuditResult:
+    """Every audit of one open recording, with (or without) a model's per-row predictions."""
+    robots = sorted(rec.robots)
+    return audit_index(
+        rec.index,
+        led_names=rec.led_names,
+        led_events={r: rec.led_events(r) for r in robots},
+        poses={r: rec.poses(r) for r in robots},
+        cameras=rec.cameras,
+        predictions=predictions,
+        read_jpeg=rec.jpeg if config.images else None,
+        config=config,
+    )
+
+
 def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
     """Audit a recording (with the checkpoints' predictions) and store it; returns the run id."""
     from ledpretext.audit.predictions import predict_rows
@@ -211,17 +228,7 @@ def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
                 batch_size=config.batch_size,
                 progress=config.progress,
             )
-        robots = sorted(rec.robots)
-        result = audit_index(
-            rec.index,
-            led_names=rec.led_names,
-            led_events={r: rec.led_events(r) for r in robots},
-            poses={r: rec.poses(r) for r in robots},
-            cameras=rec.cameras,
-            predictions=predictions,
-            read_jpeg=rec.jpeg if config.images else None,
-            config=config,
-        )
+        result = audit_recording(rec, predictions, config)
     result.summary["checkpoint_notes"] = notes
     store = AuditStore(config.store)
     run_id = store.save_run(
