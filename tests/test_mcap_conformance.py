@@ -184,6 +184,9 @@ def test_format_variant_gives_the_same_index(reference, tmp_path: Path, variant)
         assert rec.jpeg(row) == dict(written.images[camera])[t]
         assert len(rec.poses("RM2")[0]) == len(written.poses["RM2"][0])
         scanned = not rec.info().indexed
+    # The garbage collector may finalize another test's objects meanwhile ("subprocess N is still
+    # running" from a dropped Popen): a ResourceWarning is never the reader's.
+    caught = [w for w in caught if not issubclass(w.category, ResourceWarning)]
     assert bool(caught) == scanned
     for warning in caught:
         assert str(path) in str(warning.message)
