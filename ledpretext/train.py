@@ -308,9 +308,7 @@ def train_epoch(
 ) -> dict[str, float]:
     model.train()
     o = config.optim
-    steps = max(
-        1, len(frames) // o.batch_size
-    )  # drop the last partial batch: BatchNorm likes full ones
+    steps = steps_per_epoch(len(frames), o.batch_size)
     order = torch.randperm(len(frames), generator=generator)
     sums: dict[str, float] = {}
     width = model.input_size[0]
@@ -414,10 +412,13 @@ def train(config: TrainConfig) -> Path:
         best = min(best, selection)
         _log_epoch(run_dir, stats)
         epoch += 1
-        steps = max(1, len(train_set) // config.optim.batch_size)
         best_val = best if "val_loss" in stats else None
         if attempt < config.optim.restarts and at_chance(
-            config, epoch, best_val, len(robot.leds), steps
+            config,
+            epoch,
+            best_val,
+            len(robot.leds),
+            steps_per_epoch(len(train_set), config.optim.batch_size),
         ):
             attempt += 1
             chance = math.log(2) / len(robot.leds)
@@ -449,6 +450,11 @@ def train(config: TrainConfig) -> Path:
 def attempt_seed(seed: int, attempt: int) -> int:
     """The seed of a restart: far from the replica seeds 0, 1, 2, ... so attempts never share one."""
     return seed + 1000 * attempt
+
+
+def steps_per_epoch(n_frames: int, batch_size: int) -> int:
+    """Optimizer steps of one epoch: the last partial batch is dropped (BatchNorm likes full ones)."""
+    return max(1, n_frames // batch_size)
 
 
 def restart_epoch(config: OptimConfig, steps_per_epoch: int) -> int:
