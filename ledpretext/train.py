@@ -23,6 +23,7 @@ from tqdm import tqdm
 from ledpretext import readout
 from ledpretext.augment import AugmentConfig, apply_augment, mirror_permutation_for
 from ledpretext.checkpoint import (
+    check_led_layout,
     load_checkpoint,
     load_optimizer,
     save_checkpoint,
@@ -118,6 +119,9 @@ class TrainConfig:
     run_dir: Path = Path("runs/run")  # checkpoints, metrics.jsonl and config.json go here
     seed: int = 0  # weights, batch order and augmentation
     resume: bool = False  # continue from run_dir/last.safetensors if present
+    # Start from this checkpoint's weights (fine-tuning: same network and LEDs, a fresh optimizer
+    # and schedule); none = random weights. A resumed run continues from its own last weights.
+    init_from: Path | None = None
     threads: int = 0  # torch CPU threads; 0 = all cores
     device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda"
     progress: bool = True  # tqdm bars
@@ -488,7 +492,10 @@ def _fresh(
     """New weights, optimizer and batch/augmentation generator for one attempt."""
     seed = attempt_seed(config.seed, attempt)
     torch.manual_seed(seed)
-    model = build_model(config.model).to(device, memory_format=torch.channels_last)
+    model = build_model(config.model)
+    if config.init_from is not None:  # checked by check_init before any frame was decoded
+        model.load_state_dict(load_checkpoint(config.init_from).state_dict)
+    model = model.to(device, memory_format=torch.channels_last)
     optimizer = torch.optim.AdamW(
         model.parameters(), lr=config.optim.lr, weight_decay=config.optim.weight_decay
     )
@@ -525,6 +532,7 @@ def check_data(config: TrainConfig, recordings: Sequence[Recording]) -> RobotDes
         where = f"{Path(exc.path).name}: " if exc.path else ""
         raise ConfigError(where + exc.problem, field="data.recordings") from exc
     _mirror_or_none(robot, config.augment)
+    check_init(config, robot)
     n_train = sum(len(part) for _, part in split_rows(recordings, config.data, "train"))
     if n_train < config.optim.batch_size:
         raise ConfigError(
@@ -533,6 +541,32 @@ def check_data(config: TrainConfig, recordings: Sequence[Recording]) -> RobotDes
             field="optim.batch_size",
         )
     return robot
+
+
+def check_init(config: TrainConfig, robot: RobotDescription) -> None:
+    """The `init_from` checkpoint, if any, is readable and fits: the same network (every model
+    field but the LED count, which the LED check covers) and the recordings' LED layout."""
+    if config.init_from is None:
+        return
+    try:
+        ckpt = load_checkpoint(config.init_from)
+        check_led_layout(ckpt, robot, Path(config.data.all_recordings()[0]).name)
+    except CheckpointError as exc:
+        raise ConfigError(
+            f"{Path(config.init_from).name}: {exc.problem}", field="init_from"
+        ) from exc
+    theirs = ckpt.config.get("model", {})
+    ours = to_dict(config.model)
+    differ = [k for k in ours if k != "n_leds" and theirs.get(k) != ours[k]]
+    if differ:
+        detail = ", ".join(
+            f"model.{k} is {theirs.get(k)!r} there, {ours[k]!r} here" for k in differ
+        )
+        raise ConfigError(
+            f"{Path(config.init_from).name} is another network ({detail}); set the same model "
+            "fields to fine-tune it",
+            field="init_from",
+        )
 
 
 def preflight(config: TrainConfig) -> RobotDescription:

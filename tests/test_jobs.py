@@ -33,6 +33,7 @@ from app.jobs.store import JobNotFound, JobStateError, JobStore
 from app.jobs.watch import epoch_rows, read_jsonl, read_new_text, training_progress
 from app.main import create_app
 from app.settings import Settings
+from ledpretext.checkpoint import load_checkpoint
 from ledpretext.errors import ConfigError
 from ledpretext.train import TrainConfig
 
@@ -347,6 +348,9 @@ def launcher(workspace: Workspace) -> Launcher:
         ({"resume": True}, "resume"),
         ({"optimizer": {}}, "optimizer"),
         ({"data": {"exclude": "../etc/passwd"}}, "data.exclude"),
+        ({"init_from": "../../x.safetensors"}, "init_from"),
+        ({"init_from": "nope/best.safetensors"}, "init_from"),
+        ({"init_from": "tiny/config.json"}, "init_from"),
     ],
 )
 def test_invalid_train_configs_name_the_field(
@@ -368,6 +372,26 @@ def test_run_names_are_checked(launcher: Launcher, workspace: Workspace) -> None
     assert config.run_dir == workspace.runs / name and not config.progress
     assert config.data.recordings == (workspace.data / workspace.recording,)
     assert config.model.n_leds == 4  # from the recording
+
+
+def test_a_training_can_start_from_a_checkpoint_of_the_runs_folder(
+    launcher: Launcher, workspace: Workspace
+) -> None:
+    fields = {f.path: f for f in train_form()}
+    assert fields["init_from"].kind == "checkpoint" and fields["init_from"].nullable
+    # The checkpoint's network, as a user copies it into the form's model fields.
+    network = load_checkpoint(workspace.runs / workspace.checkpoint).config["model"]
+    network.pop("n_leds")
+    given = train_config(workspace, init_from=workspace.checkpoint, model=network)
+    _, config = launcher.train_config("tuned", given)
+    assert config.init_from == workspace.runs / workspace.checkpoint
+    _, config = launcher.train_config("fresh", train_config(workspace, init_from=""))
+    assert config.init_from is None
+    # Another network than the checkpoint's: refused, naming the field that differs.
+    given = train_config(workspace, init_from=workspace.checkpoint, model=network | {"p_gain": 9})
+    with pytest.raises(ConfigError, match="model.p_gain") as err:
+        launcher.train_config("other", given)
+    assert err.value.field == "init_from"
 
 
 def test_a_recording_with_another_led_layout_is_refused(

@@ -25,6 +25,7 @@ from ledpretext.train import (
     TrainConfig,
     at_chance,
     learning_rate,
+    preflight,
     restart_epoch,
     train,
 )
@@ -320,3 +321,56 @@ def test_eval_preflight_and_checkpoint_epoch(trained_run: Path, tiny_recording: 
     buf = io.BytesIO()
     point_plot(table_one({"Pretext": [table]}, n_bootstrap=20), buf)
     assert buf.getvalue().startswith(b"\x89PNG")
+
+
+def test_fine_tuning_starts_from_the_checkpoints_weights(
+    trained_run: Path, tiny_recording: Path, tmp_path: Path
+) -> None:
+    best = trained_run / "best.safetensors"
+    config = dataclasses.replace(
+        tiny_config(tiny_recording, tmp_path / "tuned"),
+        init_from=best,
+        optim=OptimConfig(epochs=1, batch_size=16, lr=1e-9, warmup_epochs=0.0),
+    )
+    train(config)
+    before = load_checkpoint(best).state_dict
+    after = load_checkpoint(tmp_path / "tuned" / "last.safetensors")
+    # A learning rate of 1e-9 moves no weight visibly: the run began at the checkpoint's weights
+    # (a fresh network differs by far more), and it records where it started. BatchNorm's running
+    # statistics are not weights: they follow the new batches.
+    for name, tensor in before.items():
+        if not name.endswith(("running_mean", "running_var", "num_batches_tracked")):
+            assert torch.allclose(after.state_dict[name], tensor, atol=1e-4), name
+    assert after.config["init_from"] == str(best)
+
+
+def test_fine_tuning_refuses_a_checkpoint_that_does_not_fit(
+    trained_run: Path, tiny_recording: Path, tmp_path: Path
+) -> None:
+    base = tiny_config(tiny_recording, tmp_path / "run")
+    ckpt = load_checkpoint(trained_run / "last.safetensors")
+    model, _ = load_model(ckpt)
+    # Another network: the error names the differing field, before any frame is decoded.
+    wider = dict(ckpt.config, model=dict(ckpt.config["model"], builder="cpu_160x90"))
+    other = save_checkpoint(tmp_path / "other.safetensors", model, wider, ckpt.robot, 1)
+    with pytest.raises(ConfigError, match="model.builder is 'cpu_160x90' there") as err:
+        preflight(dataclasses.replace(base, init_from=other))
+    assert err.value.field == "init_from"
+    # Another LED layout.
+    robot = robomaster_s1("RM1")
+    two = save_checkpoint(
+        tmp_path / "two.safetensors",
+        build_model(ModelConfig(builder="cpu_128x72", n_leds=2)),
+        dict(ckpt.config, model=dict(ckpt.config["model"], n_leds=2)),
+        dataclasses.replace(robot, leds=robot.leds[:2]),
+        1,
+    )
+    with pytest.raises(ConfigError, match="LED layout mismatch"):
+        preflight(dataclasses.replace(base, init_from=two))
+    # Not a checkpoint at all, and no file.
+    junk = tmp_path / "junk.safetensors"
+    junk.write_bytes(b"\x00" * 64)
+    for path in (junk, tmp_path / "missing.safetensors"):
+        with pytest.raises(ConfigError, match=path.name) as err:
+            preflight(dataclasses.replace(base, init_from=path))
+        assert err.value.field == "init_from"

@@ -138,7 +138,11 @@ def _widget(path: str, tp: Any) -> tuple[str, tuple[Any, ...] | None, bool, int 
             return "numbers", None, nullable, len(args)
     if tp is Path:
         # Exclusion lists are the audit page's exports below the runs folder: offered as a pick.
-        kind = {"checkpoint": "checkpoint", "data.exclude": "exclusions"}.get(path, "text")
+        kind = {
+            "checkpoint": "checkpoint",
+            "init_from": "checkpoint",
+            "data.exclude": "exclusions",
+        }.get(path, "text")
         return kind, None, nullable, None
     if tp in (bool, int, float):
         return tp.__name__, None, nullable, None
@@ -251,6 +255,8 @@ class Launcher:
             data["data"]["exclude"] = self._runs_file(exclude, "data.exclude")
         elif present:
             data["data"]["exclude"] = None
+        init = data.get("init_from")
+        data["init_from"] = None if init in (None, "") else str(self._checkpoint(init, "init_from"))
         config = from_dict(TrainConfig, data)
         name = check_name(name or default_run_name(config))
         if (self.runs_dir / name).exists() or self.busy(name):
@@ -286,6 +292,20 @@ class Launcher:
         except (PathRefused, NotListed) as exc:
             raise ConfigError(str(exc), field=field) from exc
 
+    def _checkpoint(self, checkpoint_id: Any, field: str) -> Path:
+        """The file of a checkpoint id (a .safetensors path below the runs folder)."""
+        if not isinstance(checkpoint_id, str) or not checkpoint_id:
+            raise ConfigError("pick a checkpoint", field=field)
+        try:
+            return resolve_id(self.runs_dir, checkpoint_id, ".safetensors", "checkpoint")
+        except PathRefused as exc:
+            raise ConfigError(str(exc), field=field) from exc
+        except NotListed:
+            raise ConfigError(
+                f"unknown checkpoint {checkpoint_id!r}: no such file below the runs folder",
+                field=field,
+            ) from None
+
     # --- evaluation ---
 
     def eval_config(self, name: str | None, given: Any) -> tuple[str, EvalConfig, str]:
@@ -294,18 +314,7 @@ class Launcher:
             raise ConfigError("expected an object of config fields", field="config")
         refuse_hidden(EvalConfig, given)
         data = merge(default_dict(EvalConfig), given)
-        checkpoint_id = data.get("checkpoint")
-        if not isinstance(checkpoint_id, str) or not checkpoint_id:
-            raise ConfigError("pick a checkpoint", field="checkpoint")
-        try:
-            checkpoint = resolve_id(self.runs_dir, checkpoint_id, ".safetensors", "checkpoint")
-        except PathRefused as exc:
-            raise ConfigError(str(exc), field="checkpoint") from exc
-        except NotListed:
-            raise ConfigError(
-                f"unknown checkpoint {checkpoint_id!r}: no such file below the runs folder",
-                field="checkpoint",
-            ) from None
+        checkpoint = self._checkpoint(data.get("checkpoint"), "checkpoint")
         data["checkpoint"] = str(checkpoint)
         self.recordings(data, "recordings")
         config = from_dict(EvalConfig, data)

@@ -37,8 +37,9 @@ function inputFor(field, options, id) {
     }
     case "checkpoint": {
       const select = el("select", { id });
-      select.append(el("option", { value: "", text: "(pick a checkpoint)" }));
-      for (const c of options.checkpoints || []) select.append(el("option", { value: c.id, text: `${c.id} · epoch ${c.epoch} · ${c.loss}` }));
+      // Optional (Train's init_from): empty means none, i.e. fresh weights.
+      select.append(el("option", { value: "", text: field.nullable ? "(none: fresh weights)" : "(pick a checkpoint)" }));
+      for (const c of options.checkpoints || []) select.append(el("option", { value: c.id, text: `${c.id} · epoch ${c.epoch} · ${c.loss}`, selected: c.id === value }));
       return select;
     }
     case "exclusions": {

@@ -117,21 +117,23 @@ export function prefillEval({ checkpoint, recordings = [], split = null }) {
   entry.form.scrollIntoView({ block: "start" });
 }
 
-// New checkpoints and recordings appear in the forms' pickers, keeping what is chosen.
+// New checkpoints appear in the forms' pickers (Evaluate's checkpoint, Train's init_from),
+// keeping what is chosen.
 function refreshChoices() {
-  const entry = forms.eval;
-  if (!entry) return;
-  const select = entry.form.querySelector('.field[data-field="checkpoint"] select');
-  const chosen = select.value;
-  const known = new Set([...select.options].map((o) => o.value));
-  for (const c of state.checkpoints) {
-    if (known.has(c.id)) continue;
-    const option = document.createElement("option");
-    option.value = c.id;
-    option.textContent = `${c.id} · epoch ${c.epoch} · ${c.loss}`;
-    select.append(option);
+  for (const entry of [forms.eval, forms.train]) {
+    const select = entry?.form.querySelector('.field[data-kind="checkpoint"] select');
+    if (!select) continue;
+    const chosen = select.value;
+    const known = new Set([...select.options].map((o) => o.value));
+    for (const c of state.checkpoints) {
+      if (known.has(c.id)) continue;
+      const option = document.createElement("option");
+      option.value = c.id;
+      option.textContent = `${c.id} · epoch ${c.epoch} · ${c.loss}`;
+      select.append(option);
+    }
+    select.value = chosen;
   }
-  select.value = chosen;
 }
 
 on("catalog", refreshChoices);
