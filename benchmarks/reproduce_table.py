@@ -145,6 +145,7 @@ def main() -> int:
     parser.add_argument("--models", default="pretext,upperbound")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/table"))
     parser.add_argument("--epochs", type=int, default=None, help="override the setting's epochs")
+    parser.add_argument("--builder", default=None, help="override the setting's network")
     parser.add_argument("--workers", type=int, default=0, help="parallel runs (default: 2 on CPU)")
     args = parser.parse_args()
     name = "quick" if args.quick else "full" if args.full else "cpu"
@@ -166,7 +167,7 @@ def main() -> int:
     configs = [
         TrainConfig(
             data=data,
-            model=dataclasses.replace(recipe_model(), builder=s["builder"]),
+            model=dataclasses.replace(recipe_model(), builder=args.builder or s["builder"]),
             loss=dataclasses.replace(recipe_loss(), kind=kind),  # type: ignore[arg-type]
             optim=OptimConfig(
                 epochs=epochs if kind == "pretext" else args.epochs or s["ub_epochs"],
@@ -220,7 +221,7 @@ def main() -> int:
     table.to_csv(out / "table.csv", index=False)
     elapsed = time.perf_counter() - started
     print(
-        f"\nTable I ({name}, {args.replicas} replicas, {epochs} epochs (Upperbound "
+        f"\nTable I ({name}, {args.builder or s['builder']}, {args.replicas} replicas, {epochs} epochs (Upperbound "
         f"{args.epochs or s['ub_epochs']}), {elapsed / 60:.1f} min, "
         f"torch threads {torch.get_num_threads()}):\n"
     )

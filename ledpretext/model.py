@@ -209,6 +209,12 @@ CPU_160X90_LAYERS: Final[tuple[LayerSpec, ...]] = (
 CPU_320X180_LAYERS: Final[tuple[LayerSpec, ...]] = (
     Conv(12), Conv(24), POOL, Conv(32), POOL, Conv(32), POOL, Conv(64, 3, 2), Conv(64, 3, 2),
 )  # fmt: skip
+# 192x108 in, stride 4 (48x27 maps), field 52 px: cpu_128x72's channels with the two last layers
+# dilated, so the field keeps its ratio to the width while a map cell shrinks from 20 to 13 px
+# (at 640): the resolution probe of docs/results.md. About 2.3x cpu_128x72's compute.
+CPU_192X108_LAYERS: Final[tuple[LayerSpec, ...]] = (
+    Conv(8), Conv(16), POOL, Conv(24), POOL, Conv(32), Conv(48, 3, 2), Conv(48, 3, 2),
+)  # fmt: skip
 # 128x72 in, stride 4 (32x18 maps), field 36 px: slim channels so one CPU core trains an epoch of
 # 10k frames in about two minutes (the 160x90 model above takes about five times as long).
 CPU_128X72_LAYERS: Final[tuple[LayerSpec, ...]] = (
@@ -234,6 +240,10 @@ def build_cpu_128x72(n_leds: int, **kw) -> LedFCN:
     return LedFCN(CPU_128X72_LAYERS, n_leds, input_size=(128, 72), **kw)
 
 
+def build_cpu_192x108(n_leds: int, **kw) -> LedFCN:
+    return LedFCN(CPU_192X108_LAYERS, n_leds, input_size=(192, 108), **kw)
+
+
 def build_cpu_320x180(n_leds: int, **kw) -> LedFCN:
     return LedFCN(CPU_320X180_LAYERS, n_leds, input_size=(320, 180), **kw)
 
@@ -242,6 +252,7 @@ MODELS: dict[str, Callable[..., LedFCN]] = {
     "paper": build_paper,
     "cpu_128x72": build_cpu_128x72,
     "cpu_160x90": build_cpu_160x90,
+    "cpu_192x108": build_cpu_192x108,
     "cpu_160x90_wide": build_cpu_160x90_wide,
     "cpu_320x180": build_cpu_320x180,
 }
