@@ -6,6 +6,8 @@ leaving their findings out of training help?
     python benchmarks/bench_audit.py --folds 1  # one model; its training rows are predicted in-sample
     python benchmarks/bench_audit.py --quick --oracle 1.5  # no training: a stand-in model (below)
     python benchmarks/bench_audit.py --no-retrain --checkpoint CKPT  # audit with a given model
+    python benchmarks/bench_audit.py --checkpoint CKPT --init-from CKPT --replicas 3  # (d) by
+        # fine-tuning a model of other rooms (the recipe from scratch on one room stays at chance)
 
 (a) generates a faulty recording (5% of LED labels flipped, LED messages delayed by 300 ms, three
     mocap dropouts) and its clean twin (same seed: the same frames, the true labels); LED changes
@@ -19,7 +21,9 @@ leaving their findings out of training help?
     clean twin (same predictions, since the frames are the same: every finding there is false)
 (d) trains again with the exported exclusion list (rows with a finding scoring >= 0.5) and prints
     E_uv / E_psi of both models on the test split of the clean twin, side by side (`--no-retrain`
-    skips it)
+    skips it); `--init-from CKPT` fine-tunes that model on the faulty recording instead of training
+    from scratch (with and without the list, `--replicas` seeds each), and prints the starting
+    model's errors too
 
 `--oracle SPREAD` skips (b) and (d): the predictions are the renderer's truth plus noise (LED
 logits +-2.5 with Gaussian noise of that std, presence from the peer's drawn pixels, positions
@@ -106,10 +110,24 @@ def _generate(args: tuple[SynthConfig, Path]) -> pd.DataFrame:
     return truth
 
 
-def recipe(recording: Path, run_dir: Path, setting: dict, seed: int, exclude: Path | None = None):
-    """TrainConfig defaults (the project's recipe); a short setting shortens only what it must."""
-    config = TrainConfig(run_dir=run_dir, seed=seed, progress=False)
+def recipe(
+    recording: Path,
+    run_dir: Path,
+    setting: dict,
+    seed: int,
+    exclude: Path | None = None,
+    init_from: Path | None = None,
+    epochs: int = 5,
+):
+    """TrainConfig defaults (the project's recipe); a short setting shortens only what it must.
+    With `init_from`, a fine-tuning of that model: `epochs` epochs at a quarter of the recipe's
+    learning rate (a new room, not a new task: the weights should move, not start over)."""
+    config = TrainConfig(run_dir=run_dir, seed=seed, progress=False, init_from=init_from)
     config.data = dataclasses.replace(config.data, recordings=(recording,), exclude=exclude)
+    if init_from is not None:
+        config.optim = dataclasses.replace(
+            config.optim, epochs=epochs, lr=config.optim.lr / 4, warmup_epochs=0.5
+        )
     if setting["block_s"] is not None:
         config.data.split = dataclasses.replace(
             config.data.split, block_s=setting["block_s"], guard_s=setting["guard_s"]
@@ -285,6 +303,40 @@ def audit_models(
     ]
 
 
+def finetuned_errors(
+    args: argparse.Namespace,
+    faulty: Path,
+    clean: Path,
+    exclude: Path,
+    setting: dict,
+    out: Path,
+    device: torch.device,
+) -> dict[str, dict]:
+    """(d) by fine-tuning: the start model, then per seed without / with the exclusion list, all
+    on the clean twin's test split (the fine-tunings train on the faulty recording's train split)."""
+    split = recipe(faulty, out, setting, args.seed).data.split
+    errors = {"start model": split_errors(args.init_from, clean, split, device)}
+    for seed in range(args.replicas):
+        for label, listed in (("without", None), ("with exclusions", exclude)):
+            run = out / f"finetune_{'excluded' if listed else 'all'}_s{seed}"
+            config = recipe(
+                faulty, run, setting, seed, listed, args.init_from, args.finetune_epochs
+            )
+            t0 = time.perf_counter()
+            errors[f"{label}, seed {seed}"] = split_errors(trained(config), clean, split, device)
+            print(
+                f"(d) {label}, seed {seed}: {(time.perf_counter() - t0) / 60:.1f} min", flush=True
+            )
+    for label in ("without", "with exclusions"):
+        runs = [v for k, v in errors.items() if k.startswith(label + ",")]
+        errors[f"{label}, mean"] = {
+            key: float(np.mean([r[key] for r in runs]))
+            for key in runs[0]
+            if isinstance(runs[0][key], int | float)
+        }
+    return errors
+
+
 def audit(path: Path, predictions: pd.DataFrame, config: AuditConfig) -> tuple:
     """(c) Every audit of one recording; returns the result and its index."""
     with Recording.open(path) as rec:
@@ -326,6 +378,16 @@ def main() -> int:
     parser.add_argument(
         "--no-retrain", action="store_true", help="skip (d), the training with the exclusion list"
     )
+    parser.add_argument(
+        "--init-from",
+        type=Path,
+        default=None,
+        help="(d) fine-tunes this checkpoint instead of training from scratch",
+    )
+    parser.add_argument(
+        "--finetune-epochs", type=int, default=5, help="epochs of each (d) fine-tuning"
+    )
+    parser.add_argument("--replicas", type=int, default=1, help="(d) seeds with and without")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/audit"))
     args = parser.parse_args()
     name = "quick" if args.quick else "cpu"
@@ -392,7 +454,9 @@ def main() -> int:
         out / "runs" / "exclude.csv", [(faulty.name, r) for r in rows], [rule.describe()]
     )
     errors = {}
-    if args.oracle == 0 and not args.no_retrain:
+    if args.oracle == 0 and not args.no_retrain and args.init_from is not None:
+        errors = finetuned_errors(args, faulty, clean, exclude, setting, out / "runs", device)
+    elif args.oracle == 0 and not args.no_retrain:
         without = checkpoints[0] if args.folds == 1 and not args.checkpoint else trained(base)
         with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
         errors = {
@@ -447,9 +511,13 @@ def report_training(n_excluded: int, errors: dict, elapsed: float) -> None:
         return
     print(f"\ntraining without / with the exclusion list ({n_excluded} rows with a finding >= 0.5), "
           "test split of the clean twin:")  # fmt: skip
-    print(f"  {'model':<16} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC")
+    print(f"  {'model':<24} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC")
     for label, s in errors.items():
-        print(f"  {label:<16} {s['E_uv_median']:6.1f} [{s['E_uv_median_lo']:.1f}, {s['E_uv_median_hi']:.1f}]"
+        if label.endswith("mean"):  # of the seeds' medians; their CIs do not average
+            print(f"  {label:<24} {s['E_uv_median']:6.1f}{'':<18} {s['E_psi_median']:6.1f}"
+                  f"{'':<18} {s['led_auc']:.3f}")  # fmt: skip
+            continue
+        print(f"  {label:<24} {s['E_uv_median']:6.1f} [{s['E_uv_median_lo']:.1f}, {s['E_uv_median_hi']:.1f}]"
               f"{'':<5} {s['E_psi_median']:6.1f} [{s['E_psi_median_lo']:.1f}, {s['E_psi_median_hi']:.1f}]"
               f"{'':<5} {s['led_auc']:.3f}")  # fmt: skip
 
