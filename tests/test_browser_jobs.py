@@ -130,8 +130,15 @@ def test_the_train_form_refuses_a_bad_value_next_to_its_field(page, server) -> N
     page.click(".tabs button[data-tab='train']")
     # The form is the TrainConfig: every section and the fields the issue names are there.
     for name in ("data.recordings", "data.split.val_share", "model.builder", "loss.kind",
-                 "loss.clamp", "optim.epochs", "optim.lr", "seed", "augment.hflip_p"):  # fmt: skip
+                 "loss.clamp", "optim.epochs", "optim.lr", "seed", "augment.hflip_p",
+                 "init_from"):  # fmt: skip
         assert page.is_visible(f"#train-form .field[data-field='{name}']"), name
+    # Fine-tuning is optional: fresh weights unless a checkpoint of the runs folder is picked.
+    init = "#train-form .field[data-field='init_from'] select"
+    assert page.input_value(init) == ""
+    assert "tiny/best.safetensors" in page.eval_on_selector(
+        init, "s => [...s.options].map(o => o.value)"
+    )
     fill_train_form(page, epochs="-1")
     page.click("#train-form [data-role='launch']")
     page.wait_for_selector("#train-form[data-result='refused']")
@@ -165,6 +172,11 @@ def test_a_one_epoch_job_runs_to_100_percent_and_its_checkpoint_appears(page, se
     # The viewer's checkpoint picker lists it too (the lists refresh when a job ends).
     page.wait_for_function(
         f"[...document.getElementById('checkpoint').options].some(o => o.value === '{best}')"
+    )
+    # And the Train form's init_from picker, for a fine-tuning of it.
+    page.wait_for_function(
+        "[...document.querySelector(\"#train-form .field[data-field='init_from'] select\")"
+        f".options].some(o => o.value === '{best}')"
     )
     page.wait_for_function(
         "document.getElementById('job-log').textContent.includes('epoch 1: train_loss')"
