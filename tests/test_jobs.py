@@ -240,6 +240,7 @@ def test_process_helpers_tell_live_dead_reused_and_foreign_processes() -> None:
     assert procs.signal_job(child.pid, signal.SIGKILL)
     assert procs.wait_gone(child.pid, started, 30)  # a zombie counts as gone
     assert procs.reap(child.pid) == -signal.SIGKILL
+    child.returncode = -signal.SIGKILL  # reaped by the helper: Popen must not wait (or warn) later
     assert not procs.signal_job(child.pid, signal.SIGTERM)
     assert (
         procs.describe_exit(-9) == "killed by SIGKILL" and procs.describe_exit(2) == "exit code 2"

@@ -53,6 +53,12 @@ def child_env(base: Mapping[str, str] | None = None) -> dict[str, str]:
     return env
 
 
+# Handles of jobs still running when their runner closed. Kept for the life of the process: a
+# collected Popen of a live child warns, and may reap it behind the back of the runner that adopts
+# the job next (in the same process: tests, or an app created again).
+_DETACHED: list[subprocess.Popen] = []
+
+
 class Runner:
     def __init__(
         self,
@@ -92,6 +98,9 @@ class Runner:
         self._wake.set()
         if self._thread is not None:
             self._thread.join(timeout=10)
+        with self._lock:
+            _DETACHED.extend(self._procs.values())
+            self._procs.clear()
 
     def wake(self) -> None:
         self._wake.set()
