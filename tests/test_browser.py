@@ -6,29 +6,16 @@ test-artifacts/ (the ones looked at are kept in docs/images/).
 from __future__ import annotations
 
 import contextlib
-import shutil
-import socket
-import threading
 import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
+from browser_support import ARTIFACTS, browser_page, free_port, live_server, needs_chromium
 from test_app_site import Site, dashboard_site
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-CHROMIUM = shutil.which("chromium")
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install -y chromium)"
-)
-ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
+pytestmark = needs_chromium
 TIMEOUT_MS = 20_000
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -38,52 +25,26 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Site:
 
 @pytest.fixture(scope="module")
 def server(site: Site, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, object]]:
-    import uvicorn
-
-    from app.main import create_app
     from app.settings import Settings
 
-    port, viser_port = free_port(), free_port()
+    port = free_port()
     settings = Settings(
         data_dir=site.data,
         runs_dir=site.runs,
         port=port,
-        viser_port=viser_port,
+        viser_port=free_port(),
         cache_dir=tmp_path_factory.mktemp("browser_cache"),
     )
-    app = create_app(settings)
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
-    srv = uvicorn.Server(config)
-    thread = threading.Thread(target=srv.run, daemon=True)
-    thread.start()
-    deadline = time.time() + 20
-    while not srv.started and time.time() < deadline:
-        time.sleep(0.05)
-    assert srv.started, "the dashboard did not start"
-    yield f"http://127.0.0.1:{port}/", app.state.services
-    srv.should_exit = True
-    thread.join(10)
+    with live_server(settings, start_timeout_s=20) as app:
+        yield f"http://127.0.0.1:{port}/", app.state.services
 
 
 @pytest.fixture(scope="module")
 def page(server) -> Iterator[object]:
     url, _ = server
-    ARTIFACTS.mkdir(exist_ok=True)
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"],
-        )
-        page = browser.new_page(viewport={"width": 1600, "height": 1000})
-        page.set_default_timeout(TIMEOUT_MS)
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(url)
-        page.wait_for_selector("body[data-ready='1']")
+    with browser_page(url, TIMEOUT_MS) as page:
         page.wait_for_function("document.getElementById('frame').dataset.row !== ''")
-        page.errors = errors  # type: ignore[attr-defined]
         yield page
-        browser.close()
 
 
 def shown(page) -> int:

@@ -5,18 +5,15 @@ list. Screenshots go to test-artifacts/ (the ones looked at are kept in docs/ima
 
 from __future__ import annotations
 
-import threading
-import time
 from collections.abc import Iterator
 
 import pytest
+from browser_support import ARTIFACTS, browser_page, free_port, live_server, needs_chromium
 from test_app_audit import AuditSite, build_audit_site
-from test_browser import ARTIFACTS, CHROMIUM, TIMEOUT_MS, free_port
+from test_browser import TIMEOUT_MS
 
-sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install -y chromium)"
-)
+pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+pytestmark = needs_chromium
 
 
 @pytest.fixture(scope="module")
@@ -27,9 +24,6 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> AuditSite:
 
 @pytest.fixture(scope="module")
 def base_url(site: AuditSite, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    import uvicorn
-
-    from app.main import create_app
     from app.settings import Settings
 
     port = free_port()
@@ -40,36 +34,14 @@ def base_url(site: AuditSite, tmp_path_factory: pytest.TempPathFactory) -> Itera
         viser_port=None,
         cache_dir=tmp_path_factory.mktemp("browser_audit_cache"),
     )
-    config = uvicorn.Config(create_app(settings), host="127.0.0.1", port=port, log_level="warning")
-    server = uvicorn.Server(config)
-    thread = threading.Thread(target=server.run, daemon=True)
-    thread.start()
-    deadline = time.time() + 20
-    while not server.started and time.time() < deadline:
-        time.sleep(0.05)
-    assert server.started, "the dashboard did not start"
-    yield f"http://127.0.0.1:{port}/"
-    server.should_exit = True
-    thread.join(10)
+    with live_server(settings, start_timeout_s=20):
+        yield f"http://127.0.0.1:{port}/"
 
 
 @pytest.fixture(scope="module")
 def page(base_url: str) -> Iterator[object]:
-    ARTIFACTS.mkdir(exist_ok=True)
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"],
-        )
-        page = browser.new_page(viewport={"width": 1720, "height": 1000})
-        page.set_default_timeout(TIMEOUT_MS)
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(base_url)
-        page.wait_for_selector("body[data-ready='1']")
-        page.errors = errors  # type: ignore[attr-defined]
+    with browser_page(base_url, TIMEOUT_MS, width=1720) as page:
         yield page
-        browser.close()
 
 
 def loads(page) -> int:

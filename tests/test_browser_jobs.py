@@ -10,31 +10,18 @@ the page shows, with a generous timeout, never a fixed delay.
 from __future__ import annotations
 
 import shutil
-import socket
-import threading
-import time
 from collections.abc import Iterator
-from pathlib import Path
 
 import pytest
+from browser_support import ARTIFACTS, browser_page, free_port, live_server, needs_chromium
 from test_app_site import Site, dashboard_site
 from test_jobs import Workspace, make_workspace
 
-sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
-CHROMIUM = shutil.which("chromium")
-pytestmark = pytest.mark.skipif(
-    CHROMIUM is None, reason="Debian's chromium is not installed (apt-get install -y chromium)"
-)
-ARTIFACTS = Path(__file__).resolve().parent.parent / "test-artifacts"
+pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
+pytestmark = needs_chromium
 TIMEOUT_MS = 30_000
 JOB_MS = 900_000  # a job starts a Python with torch on a machine that may be busy
 RUN = "browser-run"
-
-
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 @pytest.fixture(scope="module")
@@ -47,9 +34,6 @@ def workspace(tmp_path_factory: pytest.TempPathFactory) -> Workspace:
 
 @pytest.fixture(scope="module")
 def server(workspace: Workspace) -> Iterator[tuple[str, object]]:
-    import uvicorn
-
-    from app.main import create_app
     from app.settings import Settings
 
     port = free_port()
@@ -60,44 +44,21 @@ def server(workspace: Workspace) -> Iterator[tuple[str, object]]:
         viser_port=None,
         cache_dir=workspace.runs.parent / "cache",
     )
-    app = create_app(settings)
-    config = uvicorn.Config(app, host="127.0.0.1", port=port, log_level="warning", lifespan="on")
-    srv = uvicorn.Server(config)
-    thread = threading.Thread(target=srv.run, daemon=True)
-    thread.start()
-    deadline = time.time() + 60
-    while not srv.started and time.time() < deadline:
-        time.sleep(0.05)
-    assert srv.started, "the dashboard did not start"
-    services = app.state.services
-    yield f"http://127.0.0.1:{port}/", services
-    for job in services.jobs.list():  # a failed test must not leave a training behind
-        if job.state in ("queued", "running"):
-            services.jobs.cancel(job.id)
-    srv.should_exit = True
-    thread.join(10)
+    with live_server(settings) as app:
+        services = app.state.services
+        yield f"http://127.0.0.1:{port}/", services
+        for job in services.jobs.list():  # a failed test must not leave a training behind
+            if job.state in ("queued", "running"):
+                services.jobs.cancel(job.id)
 
 
 @pytest.fixture(scope="module")
 def page(server) -> Iterator[object]:
     url, _ = server
-    ARTIFACTS.mkdir(exist_ok=True)
-    with sync_api.sync_playwright() as p:
-        browser = p.chromium.launch(
-            executable_path=CHROMIUM,
-            args=["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking"],
-        )
-        page = browser.new_page(viewport={"width": 1600, "height": 1000})
-        page.set_default_timeout(TIMEOUT_MS)
-        errors: list[str] = []
-        page.on("pageerror", lambda e: errors.append(str(e)))
-        page.goto(url)
-        page.wait_for_selector("body[data-ready='1']")
+    with browser_page(url, TIMEOUT_MS) as page:
         for form in ("train-form", "eval-form"):  # both built from the server's schemas
             page.wait_for_selector(f"#{form}[data-ready='1']", state="attached")
-        page.errors = errors  # type: ignore[attr-defined]
         yield page
-        browser.close()
 
 
 def field(name: str) -> str:
