@@ -19,7 +19,7 @@ from ledpretext.model import COS, LED_LOGIT, P_LOGIT, SIN, ModelOutput, P
 from ledpretext.readout import PNorm, Stride, normalize_p, stride_pair
 
 Clamp = Literal["relu", "shifted"]
-HeadingWeight = Literal["pred", "target"]
+HeadingWeight = Literal["pred", "detached", "target"]
 Parts = dict[str, Tensor]
 
 # Added to every clamped LED weight before normalizing over LEDs. It keeps W defined where every
@@ -227,8 +227,10 @@ def upperbound_loss(
       (cos psi, sin psi). Chosen over 1 - cos(atan2(...) - psi) because it needs no atan2, whose
       gradient blows up where the vector is short; for a unit vector it equals 2 (1 - cos(err)),
       and it also pulls the vector's length to one (confident maps). P_n comes from the prediction
-      (`heading_weight="pred"`, the readout's weighting; the gradient also reaches P) or from the
-      normalized target disc (`"target"`, trains the heading maps at the robot only; a visible
+      (`heading_weight="pred"`, the readout's weighting; the gradient also reaches P; `"detached"`:
+      the same weights, but the heading loss does not move P: with "pred" it pulls P's peak
+      toward the cells where heading reads best, a one-cell bias measured in docs/results.md) or
+      from the normalized target disc (`"target"`, trains the heading maps at the robot only; a visible
       robot whose disc falls off the output grid then gives a constant loss of 1).
     - Only visible samples count; with none visible both terms are zeros that keep the graph.
 
@@ -256,13 +258,17 @@ def upperbound_loss(
         position_loss = zero
 
     if n_visible:
-        if heading_weight == "pred":
+        if heading_weight in ("pred", "detached"):
             p_n = normalize_p(p_logit[visible], out[P][visible], p_norm, temperature=temperature)
+            if heading_weight == "detached":
+                p_n = p_n.detach()
         elif heading_weight == "target":
             disc = position_target(u[visible], v[visible], (h, w), stride, disc_diameter_px)
             p_n = (disc / disc.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)).to(p_logit)
         else:
-            raise ValueError(f"heading_weight must be 'pred' or 'target', got {heading_weight!r}")
+            raise ValueError(
+                f"heading_weight must be 'pred', 'detached' or 'target', got {heading_weight!r}"
+            )
         c = (p_n * out[COS][visible]).sum(dim=(1, 2))
         s = (p_n * out[SIN][visible]).sum(dim=(1, 2))
         psi_v = psi[visible].to(p_logit)

@@ -47,8 +47,8 @@ class LossConfig:
         "softmax"  # P_n: spatial softmax of P's logits, or P / sum P
     )
     disc_diameter_px: float = 20.0  # upperbound position target disc, at 640 px image width
-    heading_weight: Literal["pred", "target"] = (
-        "pred"  # upperbound heading loss weighted by P_n or disc
+    heading_weight: Literal["pred", "detached", "target"] = (
+        "pred"  # upperbound heading loss weighted by P_n (detached: without moving P) or disc
     )
     # Pretext schedule of W (docs/method.md, "Position first, heading second"): uniform LED
     # weights for the first `heading_start_epochs`, then a linear blend into the cosine weights

@@ -164,7 +164,7 @@ def _hand_out(p_logit: torch.Tensor, psi_map: float, n: int = 4) -> ModelOutput:
     )
 
 
-@pytest.mark.parametrize("heading_weight", ["pred", "target"])
+@pytest.mark.parametrize("heading_weight", ["pred", "detached", "target"])
 def test_upperbound_heading_term(heading_weight: str) -> None:
     p_logit = torch.zeros(1, 6, 8)
     u, v, vis = torch.tensor([20.0]), torch.tensor([20.0]), torch.tensor([True])
@@ -180,6 +180,39 @@ def test_upperbound_heading_term(heading_weight: str) -> None:
             heading_weight=heading_weight,  # type: ignore[arg-type]
         )
         assert parts["heading"].item() == pytest.approx(expected, abs=1e-5)
+
+
+def test_a_detached_heading_weight_leaves_p_to_the_position_term() -> None:
+    u, v, psi, vis = (
+        torch.tensor([20.0]),
+        torch.tensor([20.0]),
+        torch.tensor([0.3]),
+        torch.tensor([True]),
+    )
+    angles = (
+        torch.rand(1, 6, 8, generator=torch.Generator().manual_seed(0)) * 6.0
+    )  # varies per cell
+
+    def p_gradient(weight: str, heading_factor: float) -> torch.Tensor:
+        p_logit = torch.randn(1, 6, 8, generator=torch.Generator().manual_seed(1)).requires_grad_()
+        out = _hand_out(p_logit, 0.0)
+        out.sin, out.cos = torch.sin(angles), torch.cos(angles)
+        total, _ = upperbound_loss(
+            out,
+            u,
+            v,
+            psi,
+            vis,
+            8,
+            heading_weight=weight,
+            heading_factor=heading_factor,  # type: ignore[arg-type]
+        )
+        (grad,) = torch.autograd.grad(total, p_logit)
+        return grad
+
+    # "pred": the heading term moves P too; "detached": P's gradient is the position term's alone.
+    assert not torch.allclose(p_gradient("pred", 1.0), p_gradient("pred", 0.0))
+    assert torch.allclose(p_gradient("detached", 1.0), p_gradient("detached", 0.0))
 
 
 def test_upperbound_position_term_is_bce_against_target_on_visible_only() -> None:
