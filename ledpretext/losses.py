@@ -182,6 +182,40 @@ def pretext_loss(
     return total, parts
 
 
+def flip_consistency(
+    out: ModelOutput, mirrored: ModelOutput, p_norm: PNorm = "softmax"
+) -> tuple[Tensor, Parts]:
+    """Disagreement between the maps of images (`out`) and of their mirror images (`mirrored`,
+    the same samples in the same order), mirrored back; a pretext term that needs no pose label.
+
+    Nothing in the pretext loss says *where* on the robot P should peak: any cell whose receptive
+    field sees the LEDs satisfies it, and the runs settle on a cell or two beside the body centre,
+    by the same amount at every distance (docs/results.md). Flip augmentation does not remove that
+    bias: "one cell left of the robot" is as good in a mirrored image as in the original. Asking
+    P_n(x) to equal the mirror of P_n(mirror x) does: a place fixed by the image's left or right
+    cannot satisfy both, a place fixed by the robot's own shape can. Heading mirrors as psi -> -psi,
+    so C(x) should equal the mirrored C and S(x) the negated mirrored S.
+
+    Terms, averaged over the batch: "flip_p", the Jensen-Shannon divergence of the two P_n (in
+    [0, ln 2]); "flip_heading", the squared difference of the heading vectors (C, S) weighted by
+    the mean of the two P_n (in [0, 8]). Total = flip_p + flip_heading / 8: both in [0, ~1].
+    """
+    a = normalize_p(out[P_LOGIT], out[P], p_norm)
+    b = normalize_p(mirrored[P_LOGIT].flip(-1), mirrored[P].flip(-1), p_norm)
+    m = 0.5 * (a + b)
+    tiny = 1e-12
+
+    def kl_to_m(p: Tensor) -> Tensor:
+        return (p * (torch.log(p + tiny) - torch.log(m + tiny))).sum(dim=(1, 2))
+
+    js = 0.5 * (kl_to_m(a) + kl_to_m(b))
+    dc = out[COS] - mirrored[COS].flip(-1)
+    ds = out[SIN] + mirrored[SIN].flip(-1)
+    heading = (m * (dc.square() + ds.square())).sum(dim=(1, 2))
+    total = js.mean() + heading.mean() / 8
+    return total, {"flip_p": js.mean().detach(), "flip_heading": heading.mean().detach()}
+
+
 def position_target(
     u: Tensor, v: Tensor, shape: tuple[int, int], stride: Stride, diameter: float = 20.0
 ) -> Tensor:

@@ -21,7 +21,13 @@ import torch
 from tqdm import tqdm
 
 from ledpretext import readout
-from ledpretext.augment import AugmentConfig, apply_augment, mirror_permutation_for
+from ledpretext.augment import (
+    AugmentConfig,
+    apply_augment,
+    hflip,
+    mirror_permutation_for,
+    permute_leds,
+)
 from ledpretext.checkpoint import (
     check_led_layout,
     load_checkpoint,
@@ -32,7 +38,7 @@ from ledpretext.checkpoint import (
 from ledpretext.configio import to_dict
 from ledpretext.data import DataConfig, FrameSet, led_layout, load_frames, split_rows
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
-from ledpretext.losses import pretext_loss, upperbound_loss
+from ledpretext.losses import flip_consistency, pretext_loss, upperbound_loss
 from ledpretext.metrics import heading_error, position_error
 from ledpretext.model import MODELS, LedFCN, ModelConfig, ModelOutput, build_model
 from ledpretext.recording import Recording
@@ -60,6 +66,9 @@ class LossConfig:
     # Weight and sharpness of the pretext's MIL term (LSE-pooled LED maps vs the frame's labels).
     led_mil: float = 0.0
     mil_sharpness: float = 4.0
+    # Pretext flip consistency (losses.flip_consistency, docs/method.md): the first quarter of each
+    # batch is also seen mirrored (1.25x the compute), and P and Psi of the pair must agree.
+    flip_consistency: float = 0.0
 
 
 def heading_mix(config: LossConfig, epoch: float) -> float:
@@ -153,7 +162,13 @@ class TrainConfig:
             raise ConfigError(
                 f"must be in (0, 1], got {o.chance_ratio}", field="optim.chance_ratio"
             )
-        for name in ("heading_start_epochs", "heading_ramp_epochs", "led_aux", "led_mil"):
+        for name in (
+            "heading_start_epochs",
+            "heading_ramp_epochs",
+            "led_aux",
+            "led_mil",
+            "flip_consistency",
+        ):
             if getattr(self.loss, name) < 0:
                 raise ConfigError(
                     f"must be >= 0, got {getattr(self.loss, name)}", field=f"loss.{name}"
@@ -324,10 +339,21 @@ def train_epoch(
             group["lr"] = learning_rate(o, epoch * steps + step, steps)
         idx = order[step * o.batch_size : (step + 1) * o.batch_size]
         batch = apply_augment(batch_of(frames, idx, device), config.augment, mirror, generator)
+        pairs = flip_pairs(config.loss, len(idx))
+        if pairs:
+            batch = with_mirrors(batch, pairs, mirror)  # type: ignore[arg-type]
         mix = heading_mix(config.loss, epoch + step / steps)
+        out = model(batch["image"])
         loss, parts = compute_loss(
-            config.loss, model(batch["image"]), batch, azimuths, model.stride, width, led_names, mix
+            config.loss, out, batch, azimuths, model.stride, width, led_names, mix
         )
+        if pairs:
+            n = len(idx)
+            flip, flip_parts = flip_consistency(
+                out.select(slice(0, pairs)), out.select(slice(n, n + pairs)), config.loss.p_norm
+            )
+            loss = loss + config.loss.flip_consistency * flip
+            parts = parts | flip_parts
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if o.grad_clip > 0:
@@ -344,6 +370,29 @@ def train_epoch(
     return {f"train_{k}": v / steps for k, v in sums.items()} | {
         "lr": optimizer.param_groups[0]["lr"]
     }
+
+
+def flip_pairs(config: LossConfig, batch_size: int) -> int:
+    """How many samples of a batch are also seen mirrored for the flip-consistency term."""
+    if config.kind != "pretext" or config.flip_consistency <= 0:
+        return 0
+    return max(1, batch_size // 4)
+
+
+def with_mirrors(batch: Batch, pairs: int, mirror: torch.Tensor) -> Batch:
+    """The batch followed by mirror images of its first `pairs` samples, labels mirrored too."""
+    head = {k: v[:pairs] for k, v in batch.items()}
+    image, u, psi, leds = hflip(head["image"], head["u"], head["psi"], head["leds"], mirror)
+    mirrored = head | {
+        "image": image,
+        "u": u,
+        "psi": psi,
+        "leds": leds,
+        "led_mask": permute_leds(head["led_mask"], mirror),
+    }
+    out = {k: torch.cat([batch[k], mirrored[k]]) for k in batch}
+    out["image"] = out["image"].contiguous(memory_format=torch.channels_last)
+    return out
 
 
 def train(config: TrainConfig) -> Path:
@@ -374,7 +423,7 @@ def train(config: TrainConfig) -> Path:
         recordings, config.data, "val", model.input_size, progress=config.progress
     )
     azimuths = torch.as_tensor(robot.led_azimuths, dtype=torch.float32, device=device)
-    mirror = _mirror_or_none(robot, config.augment)
+    mirror = _mirror_or_none(robot, config.augment, config.loss)
     start_epoch, best = _maybe_resume(config, run_dir, model, optimizer, generator)
     _save_attempt(run_dir, attempt)
     _write_json(run_dir / "config.json", to_dict(config))
@@ -531,7 +580,7 @@ def check_data(config: TrainConfig, recordings: Sequence[Recording]) -> RobotDes
     except RecordingError as exc:
         where = f"{Path(exc.path).name}: " if exc.path else ""
         raise ConfigError(where + exc.problem, field="data.recordings") from exc
-    _mirror_or_none(robot, config.augment)
+    _mirror_or_none(robot, config.augment, config.loss)
     check_init(config, robot)
     n_train = sum(len(part) for _, part in split_rows(recordings, config.data, "train"))
     if n_train < config.optim.batch_size:
@@ -587,14 +636,18 @@ def preflight(config: TrainConfig) -> RobotDescription:
             rec.close()
 
 
-def _mirror_or_none(robot: RobotDescription, augment: AugmentConfig) -> torch.Tensor | None:
-    if augment.hflip_p <= 0:
+def _mirror_or_none(
+    robot: RobotDescription, augment: AugmentConfig, loss: LossConfig | None = None
+) -> torch.Tensor | None:
+    """The LED mirror permutation, when flips or the flip-consistency term need one."""
+    if augment.hflip_p <= 0 and (loss is None or flip_pairs(loss, 4) == 0):
         return None
     try:
         return torch.as_tensor(mirror_permutation_for(robot))
     except ValueError as exc:
         raise ConfigError(
-            f"horizontal flip needs mirror-symmetric LEDs: {exc}", field="augment.hflip_p"
+            f"horizontal flip needs mirror-symmetric LEDs: {exc}",
+            field="augment.hflip_p" if augment.hflip_p > 0 else "loss.flip_consistency",
         ) from exc
 
 

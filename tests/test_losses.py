@@ -9,7 +9,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from ledpretext.losses import led_weights, position_target, pretext_loss, upperbound_loss
+from ledpretext.losses import (
+    flip_consistency,
+    led_weights,
+    position_target,
+    pretext_loss,
+    upperbound_loss,
+)
 from ledpretext.model import MODELS, ModelOutput
 
 AZ = torch.tensor([0.0, math.pi, math.pi / 2, -math.pi / 2])  # bf, bb, tl, tr
@@ -315,3 +321,58 @@ def test_led_mil_pools_led_maps_softly_and_leaves_p_and_psi_alone() -> None:
     _, p_on = pretext_loss(out, on, mask, az, led_mil=1.0, mil_sharpness=8.0)
     _, p_off = pretext_loss(out, off, mask, az, led_mil=1.0, mil_sharpness=8.0)
     assert p_on["led_mil"] < 0.05 < 3.0 < p_off["led_mil"]
+
+
+def _random_out(B: int = 2, h: int = 6, w: int = 8, n: int = 4, seed: int = 0) -> ModelOutput:
+    g = torch.Generator().manual_seed(seed)
+    p_logit = torch.randn(B, h, w, generator=g) * 3
+    angle = torch.rand(B, h, w, generator=g) * 6.0
+    led_logit = torch.randn(B, n, h, w, generator=g)
+    return ModelOutput(
+        p_logit=p_logit,
+        p=torch.sigmoid(p_logit),
+        sin=torch.sin(angle),
+        cos=torch.cos(angle),
+        led_logit=led_logit,
+        led=torch.sigmoid(led_logit),
+    )
+
+
+def test_flip_consistency_is_zero_for_mirror_equivariant_maps() -> None:
+    out = _random_out()
+    # What an equivariant network gives for the mirror image: every map mirrored, sin negated.
+    mirrored = ModelOutput(
+        p_logit=out.p_logit.flip(-1),
+        p=out.p.flip(-1),
+        sin=-out.sin.flip(-1),
+        cos=out.cos.flip(-1),
+        led_logit=out.led_logit.flip(-1),
+        led=out.led.flip(-1),
+    )
+    total, parts = flip_consistency(out, mirrored)
+    assert total.item() == pytest.approx(0.0, abs=1e-6)
+    assert parts["flip_p"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_flip_consistency_penalizes_a_peak_beside_the_robot_in_image_space() -> None:
+    # A robot at column 4 of 8 (mirror: column 3); P peaks one cell left of it in both images.
+    p_logit = torch.full((1, 1, 8), -20.0)
+    left = p_logit.clone()
+    left[0, 0, 3] = 20.0  # image: one left of 4
+    left_in_mirror = p_logit.clone()
+    left_in_mirror[0, 0, 2] = 20.0  # mirror image: one left of 3
+    zeros = torch.zeros(1, 1, 8)
+    leds = torch.zeros(1, 4, 1, 8)
+
+    def out_for(logit: torch.Tensor) -> ModelOutput:
+        return ModelOutput(logit, torch.sigmoid(logit), zeros, zeros + 1, leds, leds + 0.5)
+
+    _, parts = flip_consistency(out_for(left), out_for(left_in_mirror))
+    assert parts["flip_p"].item() == pytest.approx(math.log(2), rel=1e-4)  # disjoint: the maximum
+    # Peaks at the mirror-consistent place (column 4 in the image, 3 in the mirror): none.
+    at = p_logit.clone()
+    at[0, 0, 4] = 20.0
+    at_in_mirror = p_logit.clone()
+    at_in_mirror[0, 0, 3] = 20.0
+    _, parts = flip_consistency(out_for(at), out_for(at_in_mirror))
+    assert parts["flip_p"].item() == pytest.approx(0.0, abs=1e-6)

@@ -374,3 +374,40 @@ def test_fine_tuning_refuses_a_checkpoint_that_does_not_fit(
         with pytest.raises(ConfigError, match=path.name) as err:
             preflight(dataclasses.replace(base, init_from=path))
         assert err.value.field == "init_from"
+
+
+def test_flip_consistency_trains_on_mirrored_pairs(tiny_recording: Path, tmp_path: Path) -> None:
+    from ledpretext.augment import mirror_permutation_for
+    from ledpretext.train import flip_pairs, with_mirrors
+
+    config = tiny_config(tiny_recording, tmp_path / "run", flip_consistency=1.0)
+    config.optim.epochs = 1
+    assert flip_pairs(config.loss, 16) == 4 and flip_pairs(LossConfig(), 16) == 0
+    robot = robomaster_s1("RM1")
+    mirror = torch.as_tensor(mirror_permutation_for(robot))
+    g = torch.Generator().manual_seed(0)
+    batch = {
+        "image": torch.rand(3, 3, 8, 12, generator=g),
+        "leds": torch.tensor([[1.0, 0, 1, 0], [0, 1, 0, 1], [1, 1, 0, 0]]),
+        "led_mask": torch.tensor([[True, True, True, False]] * 3),
+        "u": torch.tensor([2.0, 5.0, 7.0]),
+        "v": torch.tensor([1.0, 2.0, 3.0]),
+        "psi": torch.tensor([0.5, -1.0, 3.0]),
+        "visible": torch.tensor([True, True, False]),
+    }
+    both = with_mirrors(batch, 2, mirror)
+    assert len(both["image"]) == 5
+    assert torch.equal(both["image"][3], batch["image"][0].flip(-1))
+    assert both["u"][3:].tolist() == [10.0, 7.0] and both["v"][3:].tolist() == [1.0, 2.0]
+    assert both["psi"][3].item() == pytest.approx(-0.5)
+    tl, tr = robot.led_names.index("tl"), robot.led_names.index("tr")
+    assert (
+        both["leds"][3, tl] == batch["leds"][0, tr] and both["leds"][3, tr] == batch["leds"][0, tl]
+    )
+    assert both["led_mask"][3, tl] == batch["led_mask"][0, tr]
+    train(config)
+    (metrics,) = read_metrics(tmp_path / "run")
+    assert metrics["train_flip_p"] >= 0 and metrics["train_flip_heading"] >= 0
+    # Without flip augmentation the term still finds the LEDs' mirror partners.
+    bad = dataclasses.replace(config, augment=dataclasses.replace(config.augment, hflip_p=0.0))
+    assert preflight(bad) is not None  # the recording's LEDs do mirror
