@@ -1,0 +1,65 @@
+"""Where P's peak sits relative to the ground truth: per run, the median offset (du, dv) of the
+predicted from the true image position, the error with that offset removed, and both by distance.
+
+    python benchmarks/offsets.py benchmarks/out/table/cpu/runs/pretext_r0 [RUN ...]
+
+Reads each run's `eval/test/per_sample.parquet` (written by `ledpretext eval` and the Table I
+benchmark). A constant offset at every distance is a bias of where the model puts P (a part of the
+robot, or a cell beside it), not noise; docs/results.md discusses what the runs showed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+
+def offsets(table: pd.DataFrame, bins: int = 5) -> tuple[dict, pd.DataFrame]:
+    """Summary and per-distance-bin figures of the visible rows of a per-sample table."""
+    v = table[table["visible"]].copy()
+    v["du"], v["dv"] = v.u_pred - v.u_true, v.v_pred - v.v_true
+    mu, mv = float(v.du.median()), float(v.dv.median())
+    summary = {
+        "n": len(v),
+        "E_uv": float(v.E_uv.median()),
+        "E_psi": float(v.E_psi.median()),
+        "du": mu,
+        "dv": mv,
+        "E_uv_offset_removed": float(np.median(np.hypot(v.du - mu, v.dv - mv))),
+        "share_below_30": float((v.E_uv < 30).mean()),
+    }
+    v["depth [m]"] = pd.qcut(v.depth, bins)
+    by_depth = v.groupby("depth [m]", observed=True).agg(
+        n=("E_uv", "size"), E_uv=("E_uv", "median"), du=("du", "median"), dv=("dv", "median")
+    )
+    return summary, by_depth
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("runs", nargs="+", type=Path, help="run folders (with eval/test/)")
+    parser.add_argument("--bins", type=int, default=5, help="distance quantile bins")
+    args = parser.parse_args()
+    for run in args.runs:
+        path = run / "eval" / "test" / "per_sample.parquet"
+        if not path.is_file():
+            print(f"{run}: no {path.relative_to(run)} (evaluate the run first)", file=sys.stderr)
+            return 2
+        s, by_depth = offsets(pd.read_parquet(path), args.bins)
+        print(
+            f"{run}: E_uv {s['E_uv']:.1f} px, E_psi {s['E_psi']:.1f} deg, median offset "
+            f"({s['du']:+.1f}, {s['dv']:+.1f}) px, offset removed {s['E_uv_offset_removed']:.1f} px, "
+            f"{s['share_below_30']:.1%} under 30 px ({s['n']} visible)"
+        )
+        print(by_depth.round(1).to_string(), end="\n\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
