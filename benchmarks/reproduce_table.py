@@ -16,6 +16,7 @@ import dataclasses
 import json
 import multiprocessing as mp
 import os
+import shutil
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -24,6 +25,7 @@ from pathlib import Path
 import pandas as pd
 import torch
 
+from ledpretext.configio import to_dict
 from ledpretext.data import DataConfig, led_layout, load_frames
 from ledpretext.evaluate import (
     EvalConfig,
@@ -121,12 +123,45 @@ def make_recordings(
     return paths
 
 
+# Fields that do not change what a run learns.
+NOT_COMPARED = frozenset({"threads", "progress", "device"})
+
+
+def same_config(saved: dict, new: dict, default: dict) -> bool:
+    """Whether a finished run's recorded config (config.json) is `new`; a field added to the
+    config since the run was made must be at its default (the run then did what it does now)."""
+    for key, value in new.items():
+        if key in NOT_COMPARED:
+            continue
+        if key not in saved:
+            if value != default.get(key):
+                return False
+        elif isinstance(value, dict):
+            if not same_config(saved[key], value, default.get(key, {})):
+                return False
+        elif saved[key] != value:
+            return False
+    return True
+
+
+def reusable(config: TrainConfig) -> bool:
+    """A finished run of this very config: the benchmark reuses it instead of training again."""
+    run_dir = Path(config.run_dir)
+    if not (run_dir / "done").exists() or not (run_dir / "config.json").exists():
+        return False
+    saved = json.loads((run_dir / "config.json").read_text())
+    as_json = json.loads(json.dumps(to_dict(config)))
+    default = json.loads(json.dumps(to_dict(TrainConfig())))
+    return same_config(saved, as_json, default)
+
+
 def _train_and_evaluate(config: TrainConfig) -> dict:
     """One replica in its own process with one thread: two run side by side on two cores."""
     run_dir = Path(config.run_dir)
     best = run_dir / "best.safetensors"
     t0 = time.perf_counter()
-    if not (run_dir / "done").exists():
+    if not reusable(config):
+        shutil.rmtree(run_dir, ignore_errors=True)  # another config's checkpoints and metrics
         best = train(config)
         (run_dir / "done").write_text(best.name)
     summary = evaluate(EvalConfig(checkpoint=best, split="test", progress=False))
