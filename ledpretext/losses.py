@@ -248,7 +248,7 @@ def upperbound_loss(
     disc_diameter_px: float = 20.0,
     p_norm: PNorm = "softmax",
     temperature: float = 1.0,
-    heading_weight: HeadingWeight = "pred",
+    heading_weight: HeadingWeight = "detached",
     heading_factor: float = 1.0,
     negatives: bool = False,
 ) -> tuple[Tensor, Parts]:

@@ -53,9 +53,9 @@ class LossConfig:
         "softmax"  # P_n: spatial softmax of P's logits, or P / sum P
     )
     disc_diameter_px: float = 20.0  # upperbound position target disc, at 640 px image width
-    heading_weight: Literal["pred", "detached", "target"] = (
-        "pred"  # upperbound heading loss weighted by P_n (detached: without moving P) or disc
-    )
+    # Upperbound heading loss weighted by P_n without moving P ("detached"), by P_n ("pred": the
+    # heading term then drags P's peak about a cell off the robot, docs/results.md), or by the disc.
+    heading_weight: Literal["pred", "detached", "target"] = "detached"
     # Pretext schedule of W (docs/method.md, "Position first, heading second"): uniform LED
     # weights for the first `heading_start_epochs`, then a linear blend into the cosine weights
     # over `heading_ramp_epochs`. 0 and 0 = the paper's loss from the first step.
