@@ -67,8 +67,11 @@ class LossConfig:
     led_mil: float = 0.0
     mil_sharpness: float = 4.0
     # Pretext flip consistency (losses.flip_consistency, docs/method.md): the first quarter of each
-    # batch is also seen mirrored (1.25x the compute), and P and Psi of the pair must agree.
+    # batch is also seen mirrored (1.25x the compute), and P and Psi of the pair must agree, from
+    # `flip_start_epochs` on (a uniform P agrees with its mirror: from the first step the term
+    # holds the pretext at chance).
     flip_consistency: float = 0.0
+    flip_start_epochs: float = 0.0
 
 
 def heading_mix(config: LossConfig, epoch: float) -> float:
@@ -105,10 +108,18 @@ def recipe_model() -> ModelConfig:
 
 def recipe_loss() -> LossConfig:
     """The CPU recipe's pretext loss (docs/method.md): the paper's, relu-clamped W, plus the
-    auxiliary LED term (0.25: every LED map learns where P_n points) and the MIL term (1.0: the
-    LED maps learn to fire on lit LEDs before P_n points anywhere)."""
+    auxiliary LED term (0.25: every LED map learns where P_n points), the MIL term (1.0: the
+    LED maps learn to fire on lit LEDs before P_n points anywhere) and, from epoch 2, the flip
+    consistency (1.0: P may not sit beside the robot by the same amount in a mirror image)."""
     return LossConfig(
-        kind="pretext", clamp="relu", p_norm="softmax", led_aux=0.25, led_mil=1.0, mil_sharpness=4.0
+        kind="pretext",
+        clamp="relu",
+        p_norm="softmax",
+        led_aux=0.25,
+        led_mil=1.0,
+        mil_sharpness=4.0,
+        flip_consistency=1.0,
+        flip_start_epochs=2.0,
     )
 
 
@@ -168,6 +179,7 @@ class TrainConfig:
             "led_aux",
             "led_mil",
             "flip_consistency",
+            "flip_start_epochs",
         ):
             if getattr(self.loss, name) < 0:
                 raise ConfigError(
@@ -339,7 +351,7 @@ def train_epoch(
             group["lr"] = learning_rate(o, epoch * steps + step, steps)
         idx = order[step * o.batch_size : (step + 1) * o.batch_size]
         batch = apply_augment(batch_of(frames, idx, device), config.augment, mirror, generator)
-        pairs = flip_pairs(config.loss, len(idx))
+        pairs = flip_pairs(config.loss, len(idx), epoch + step / steps)
         if pairs:
             batch = with_mirrors(batch, pairs, mirror)  # type: ignore[arg-type]
         mix = heading_mix(config.loss, epoch + step / steps)
@@ -372,9 +384,12 @@ def train_epoch(
     }
 
 
-def flip_pairs(config: LossConfig, batch_size: int) -> int:
-    """How many samples of a batch are also seen mirrored for the flip-consistency term."""
+def flip_pairs(config: LossConfig, batch_size: int, epoch: float | None = None) -> int:
+    """How many samples of a batch are also seen mirrored for the flip-consistency term (at
+    fractional `epoch`; None: whether it is on at all)."""
     if config.kind != "pretext" or config.flip_consistency <= 0:
+        return 0
+    if epoch is not None and epoch < config.flip_start_epochs:
         return 0
     return max(1, batch_size // 4)
 
