@@ -108,18 +108,11 @@ def recipe_model() -> ModelConfig:
 
 def recipe_loss() -> LossConfig:
     """The CPU recipe's pretext loss (docs/method.md): the paper's, relu-clamped W, plus the
-    auxiliary LED term (0.25: every LED map learns where P_n points), the MIL term (1.0: the
-    LED maps learn to fire on lit LEDs before P_n points anywhere) and, from epoch 2, the flip
-    consistency (1.0: P may not sit beside the robot by the same amount in a mirror image)."""
+    auxiliary LED term (0.25: every LED map learns where P_n points) and the MIL term (1.0: the
+    LED maps learn to fire on lit LEDs before P_n points anywhere). The flip consistency stays
+    off: from epoch 2 it slowed learning (docs/method.md, "Flip consistency")."""
     return LossConfig(
-        kind="pretext",
-        clamp="relu",
-        p_norm="softmax",
-        led_aux=0.25,
-        led_mil=1.0,
-        mil_sharpness=4.0,
-        flip_consistency=1.0,
-        flip_start_epochs=2.0,
+        kind="pretext", clamp="relu", p_norm="softmax", led_aux=0.25, led_mil=1.0, mil_sharpness=4.0
     )
 
 
