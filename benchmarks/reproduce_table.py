@@ -39,7 +39,6 @@ from ledpretext.evaluate import (
 from ledpretext.recording import Recording
 from ledpretext.synth import SynthConfig, generate
 from ledpretext.train import (
-    LossConfig,
     OptimConfig,
     TrainConfig,
     recipe_augment,
@@ -156,15 +155,6 @@ def reusable(config: TrainConfig) -> bool:
     return same_config(saved, as_json, default)
 
 
-def loss_for(kind: str) -> LossConfig:
-    """The recipe's loss for a model kind; the flip consistency is a pretext term, off in the
-    Upperbound's config so that it says what the run trained."""
-    loss = dataclasses.replace(recipe_loss(), kind=kind)  # type: ignore[arg-type]
-    if kind != "pretext":
-        loss = dataclasses.replace(loss, flip_consistency=0.0, flip_start_epochs=0.0)
-    return loss
-
-
 def _train_and_evaluate(config: TrainConfig) -> dict:
     """One replica in its own process with one thread: two run side by side on two cores."""
     run_dir = Path(config.run_dir)
@@ -213,7 +203,7 @@ def main() -> int:
         TrainConfig(
             data=data,
             model=dataclasses.replace(recipe_model(), builder=args.builder or s["builder"]),
-            loss=loss_for(kind),
+            loss=dataclasses.replace(recipe_loss(), kind=kind),  # type: ignore[arg-type]
             optim=OptimConfig(
                 epochs=epochs if kind == "pretext" else args.epochs or s["ub_epochs"],
                 batch_size=s["batch"],

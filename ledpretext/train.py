@@ -377,12 +377,14 @@ def train_epoch(
     }
 
 
-def flip_pairs(config: LossConfig, batch_size: int, epoch: float | None = None) -> int:
-    """How many samples of a batch are also seen mirrored for the flip-consistency term (at
-    fractional `epoch`; None: whether it is on at all)."""
-    if config.kind != "pretext" or config.flip_consistency <= 0:
-        return 0
-    if epoch is not None and epoch < config.flip_start_epochs:
+def uses_flip_consistency(config: LossConfig) -> bool:
+    return config.kind == "pretext" and config.flip_consistency > 0
+
+
+def flip_pairs(config: LossConfig, batch_size: int, epoch: float) -> int:
+    """How many samples of a batch are also seen mirrored for the flip-consistency term at
+    fractional `epoch` (0 before `flip_start_epochs`)."""
+    if not uses_flip_consistency(config) or epoch < config.flip_start_epochs:
         return 0
     return max(1, batch_size // 4)
 
@@ -648,7 +650,7 @@ def _mirror_or_none(
     robot: RobotDescription, augment: AugmentConfig, loss: LossConfig | None = None
 ) -> torch.Tensor | None:
     """The LED mirror permutation, when flips or the flip-consistency term need one."""
-    if augment.hflip_p <= 0 and (loss is None or flip_pairs(loss, 4) == 0):
+    if augment.hflip_p <= 0 and (loss is None or not uses_flip_consistency(loss)):
         return None
     try:
         return torch.as_tensor(mirror_permutation_for(robot))

@@ -382,7 +382,7 @@ def test_flip_consistency_trains_on_mirrored_pairs(tiny_recording: Path, tmp_pat
 
     config = tiny_config(tiny_recording, tmp_path / "run", flip_consistency=1.0)
     config.optim.epochs = 1
-    assert flip_pairs(config.loss, 16) == 4 and flip_pairs(LossConfig(), 16) == 0
+    assert flip_pairs(config.loss, 16, epoch=0.0) == 4 and flip_pairs(LossConfig(), 16, 0.0) == 0
     later = LossConfig(flip_consistency=1.0, flip_start_epochs=2.0)
     assert flip_pairs(later, 16, epoch=1.5) == 0 and flip_pairs(later, 16, epoch=2.0) == 4
     robot = robomaster_s1("RM1")

@@ -217,15 +217,7 @@ class Launcher:
     def recording(self, recording_id: Any, field: str) -> str:
         if not isinstance(recording_id, str):
             raise ConfigError(f"expected a recording id, got {recording_id!r}", field=field)
-        try:
-            return str(resolve_id(self.data_dir, recording_id, ".mcap", "recording"))
-        except PathRefused as exc:
-            raise ConfigError(str(exc), field=field) from exc
-        except NotListed:
-            raise ConfigError(
-                f"unknown recording {recording_id!r}: no such file below the data folder",
-                field=field,
-            ) from None
+        return str(_resolve(self.data_dir, recording_id, ".mcap", "recording", "data", field))
 
     def recordings(self, data: dict[str, Any], path: str) -> None:
         """Replace the recording ids at `path` (a list) by their files, in place."""
@@ -296,15 +288,7 @@ class Launcher:
         """The file of a checkpoint id (a .safetensors path below the runs folder)."""
         if not isinstance(checkpoint_id, str) or not checkpoint_id:
             raise ConfigError("pick a checkpoint", field=field)
-        try:
-            return resolve_id(self.runs_dir, checkpoint_id, ".safetensors", "checkpoint")
-        except PathRefused as exc:
-            raise ConfigError(str(exc), field=field) from exc
-        except NotListed:
-            raise ConfigError(
-                f"unknown checkpoint {checkpoint_id!r}: no such file below the runs folder",
-                field=field,
-            ) from None
+        return _resolve(self.runs_dir, checkpoint_id, ".safetensors", "checkpoint", "runs", field)
 
     # --- evaluation ---
 
@@ -340,6 +324,18 @@ class Launcher:
             out = (base / name).as_posix()
         config.out_dir = self.runs_dir / out
         return name, config, out
+
+
+def _resolve(root: Path, file_id: str, suffix: str, kind: str, folder: str, field: str) -> Path:
+    """The file of an id below `root`, or a ConfigError for `field` saying why not."""
+    try:
+        return resolve_id(root, file_id, suffix, kind)
+    except PathRefused as exc:
+        raise ConfigError(str(exc), field=field) from exc
+    except NotListed:
+        raise ConfigError(
+            f"unknown {kind} {file_id!r}: no such file below the {folder} folder", field=field
+        ) from None
 
 
 def default_run_name(config: TrainConfig) -> str:
