@@ -140,10 +140,15 @@ def recipe(
 
 
 def trained(config: TrainConfig) -> Path:
-    """Train once; a finished run of the same config (and exclusion list) is reused."""
+    """Train once; a finished run of the same config, exclusion list and start checkpoint is
+    reused (the files' contents count, not only their paths: a retrained Table I model at the same
+    path must not reuse fine-tunings of the previous one)."""
     done = Path(config.run_dir) / "done"
     excluded = Path(config.data.exclude).read_text() if config.data.exclude else ""
-    key = hashlib.sha256((json.dumps(to_dict(config)) + excluded).encode()).hexdigest()
+    start = Path(config.init_from).read_bytes() if config.init_from else b""
+    key = hashlib.sha256(
+        (json.dumps(to_dict(config)) + excluded).encode() + hashlib.sha256(start).digest()
+    ).hexdigest()
     if not done.exists() or done.read_text() != key:
         shutil.rmtree(config.run_dir, ignore_errors=True)  # no resume from another config
         train(config)
