@@ -65,9 +65,10 @@ SETTINGS = {
         val=5.0,
         test=10.0,
         builder="cpu_128x72",
-        epochs=10,
-        # The Upperbound converges in a few epochs (28 px / 14 deg after two); half the Pretext's
-        # budget keeps the benchmark within 2 h and can only make the upper bound weaker.
+        # 20 epochs: 0.45x / 0.59x the Dummy's errors against 0.56x / 0.66x at 10 (docs/results.md).
+        epochs=20,
+        # The Upperbound converges in a few epochs (28 px / 14 deg after two); a quarter of the
+        # Pretext's budget keeps the benchmark within 2 h and can only make the upper bound weaker.
         ub_epochs=5,
         batch=32,
         lr=2e-3,
