@@ -290,6 +290,8 @@ def test_run_audit_with_a_checkpoint_predicts_every_row(
     # The checkpoint trained on the train blocks of this recording: the rest is held out.
     assert 0.2 < predictions["held_out_share"] < 0.95
     assert "training split recomputed" in result.summary["checkpoint_notes"][0]
+    # Its validation rows are in the audited recording itself: no independent reference offset.
+    assert "no reference offset" in result.summary["checkpoint_notes"][1]
     assert {e["camera"] for e in result.summary["clock_offsets"]} == {"RM1", "RM2"}
     run = AuditStore(store).run(run_id)
     assert run.checkpoints == [str(checkpoint.resolve())]
@@ -298,3 +300,5 @@ def test_run_audit_with_a_checkpoint_predicts_every_row(
     _, copy = run_audit(site.data / site.recording, config)
     assert copy.summary["predictions"]["held_out_share"] == 0.0
     assert "elsewhere" in copy.summary["checkpoint_notes"][0]
+    # The original is another file: the model's own offset comes from its validation rows there.
+    assert "own offset on" in copy.summary["checkpoint_notes"][1]

@@ -388,6 +388,25 @@ def test_a_constant_offset_is_a_calibration_finding() -> None:
     assert "RM1's calibration" in findings[0].explanation and findings[0].score > 0.9
 
 
+def test_the_model_s_own_offset_on_its_validation_data_is_not_the_calibration() -> None:
+    # A pretext model whose P sits (-6, +4) px off at every distance everywhere, also on the
+    # recordings it was validated with: the audited camera is fine.
+    index, pred = calibration_case((-6.0, 4.0), (3.0, -5.0))
+    pred["u_ref_offset"], pred["v_ref_offset"] = -6.0, 4.0
+    findings, summary = projection.calibration_findings(
+        index, pred, np.ones(len(index)), {"RM1": 160}
+    )
+    assert findings == [] and not summary["RM1"]["significant"]
+    assert summary["RM1"]["model_offset_px"] == pytest.approx((-6.0, 4.0))
+    # The same model on a camera whose principal point is off by (+5, 0) px more.
+    index, pred = calibration_case((-1.0, 4.0), (3.0, -5.0))
+    pred["u_ref_offset"], pred["v_ref_offset"] = -6.0, 4.0
+    findings, summary = projection.calibration_findings(
+        index, pred, np.ones(len(index)), {"RM1": 160}
+    )
+    assert len(findings) == 1 and summary["RM1"]["offset_px"][0] == pytest.approx(5.0, abs=1.0)
+
+
 def test_an_offset_that_falls_with_distance_is_the_model_not_the_calibration() -> None:
     index, pred = calibration_case((0.0, 0.0), (6.0, -8.0), seed=1)
     findings, summary = projection.calibration_findings(

@@ -10,6 +10,7 @@ A predictions table has one row per index row it covers:
 | `led_<name>_prob` | LED-on probability readout |
 | `p_peak` | share of P_n's mass in the 3x3 cells around its argmax: how sure the model is that a robot is there (P_n is a softmax over cells, so it always sums to one) |
 | `held_out` | the model that made this prediction did not train on this row |
+| `u_ref_offset`, `v_ref_offset` | that model's own constant offset from the reference point on its validation rows [recording px] (0 where it has none; `reference_offset`) |
 
 `predict_rows` makes one from checkpoints; tests and other callers may build one by hand (only the
 columns an audit reads are needed). With several checkpoints each row is predicted by the first
@@ -145,7 +146,72 @@ def predict_rows(
         )
     for j, column in enumerate(columns):
         out[column] = values[:, j]
+    shares = []
+    for path, ckpt in zip(checkpoints, ckpts, strict=True):
+        share, note = reference_offset(ckpt, Path(rec.path), device, batch_size)
+        shares.append(share or (0.0, 0.0))
+        notes.append(f"{path}: {note}")
+    widths = np.array([rec.cameras[c].width for c in index["camera"]], np.float64)
+    heights = np.array([rec.cameras[c].height for c in index["camera"]], np.float64)
+    share_of_row = np.array(shares)[model_of_row]
+    out["u_ref_offset"] = share_of_row[:, 0] * widths
+    out["v_ref_offset"] = share_of_row[:, 1] * heights
     return out, notes
+
+
+def reference_offset(
+    ckpt: Checkpoint, audited: Path, device: str | torch.device, batch_size: int = 64
+) -> tuple[tuple[float, float] | None, str]:
+    """The checkpoint's constant offset from the reference point on its validation rows with a
+    visible peer, as shares of the image width and height, and a note saying where it came from.
+
+    The constant c of d = c + k / depth (projection.fit_offsets), on validation recordings other
+    than the audited one: a pretext model's P sits a cell or two off the reference point at every
+    distance, which the calibration audit would otherwise report as the camera's. The audit then
+    asks whether the audited camera differs from the recordings the model was validated on.
+    None (no correction) when those recordings are not here or have no such rows.
+    """
+    from ledpretext.audit.projection import fit_offsets, robust_rows  # it imports `aligned`
+
+    try:
+        data = from_dict(DataConfig, ckpt.config.get("data", {}), prefix="data.")
+    except ConfigError as exc:
+        return None, f"no reference offset (unreadable data config: {exc})"
+    du, dv, depth, widths, heights = [], [], [], [], []
+    with tqdm(disable=True) as bar:
+        for path in data.all_recordings():
+            if _same_file(Path(path), audited) or not Path(path).is_file():
+                continue
+            try:
+                with Recording.open(Path(path)) as rec:
+                    table = split_index(rec, data)
+                    rows = np.flatnonzero(
+                        (table["split"] == "val").to_numpy() & table["visible"].to_numpy(bool)
+                    )
+                    if not len(rows):
+                        continue
+                    pred = _predict(rec, ckpt, rows, device, batch_size, bar)
+                    cams = table["camera"].to_numpy()[rows]
+                    widths.append([rec.cameras[c].width for c in cams])
+                    heights.append([rec.cameras[c].height for c in cams])
+                    du.append(pred[:, 0] - table["u"].to_numpy()[rows])
+                    dv.append(pred[:, 1] - table["v"].to_numpy()[rows])
+                    depth.append(table["depth"].to_numpy()[rows])
+            except LedpretextError:
+                continue  # an unreadable validation recording gives no reference
+    if not du:
+        return None, "no reference offset (no validation rows of other recordings here)"
+    u, v, d = np.concatenate(du), np.concatenate(dv), np.concatenate(depth)
+    ok = robust_rows(u, v, d)
+    if ok.sum() < 30:
+        return None, f"no reference offset (only {int(ok.sum())} validation rows)"
+    w, h = np.concatenate(widths)[ok], np.concatenate(heights)[ok]
+    c, _ = fit_offsets(u[ok] / w, v[ok] / h, 1.0 / d[ok])
+    note = (
+        f"own offset on {int(ok.sum())} validation rows: ({c[0]:+.3f}, {c[1]:+.3f}) of the image "
+        "(subtracted before the calibration audit)"
+    )
+    return (float(c[0]), float(c[1])), note
 
 
 def ensemble_leds(probs: np.ndarray) -> np.ndarray:

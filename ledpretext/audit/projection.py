@@ -169,6 +169,17 @@ def fit_offsets(
     return coef[0], coef[1]
 
 
+def robust_rows(du: np.ndarray, dv: np.ndarray, depth: np.ndarray) -> np.ndarray:
+    """Rows with finite offsets and depth, within four robust deviations of the median offset
+    on both axes (the rest are misdetections, not calibration)."""
+    ok = np.isfinite(du) & np.isfinite(dv) & (depth > 0)
+    for d in (du, dv):
+        med = np.median(d[ok]) if ok.any() else 0.0
+        mad = 1.4826 * np.median(np.abs(d[ok] - med)) if ok.any() else 0.0
+        ok &= np.abs(d - med) <= 4 * max(mad, 1.0)
+    return ok
+
+
 def calibration_fit(
     part: pd.DataFrame,
     u_pred: np.ndarray,
@@ -186,11 +197,7 @@ def calibration_fit(
     du = u_pred - part["u"].to_numpy()
     dv = v_pred - part["v"].to_numpy()
     depth = part["depth"].to_numpy()
-    ok = np.isfinite(du) & np.isfinite(dv) & (depth > 0)
-    for d in (du, dv):
-        med = np.median(d[ok]) if ok.any() else 0.0
-        mad = 1.4826 * np.median(np.abs(d[ok] - med)) if ok.any() else 0.0
-        ok &= np.abs(d - med) <= 4 * max(mad, 1.0)
+    ok = robust_rows(du, dv, depth)
     if ok.sum() < options.min_calibration_rows:
         return None
     du, dv, inv = du[ok], dv[ok], 1.0 / depth[ok]
@@ -242,8 +249,14 @@ def calibration_findings(
     findings: list[Finding] = []
     summary: dict[str, dict[str, Any]] = {}
     confident = np.nan_to_num(sees, nan=0.0) >= 0.5
-    u_pred = aligned(predictions, index, "u_pred")
-    v_pred = aligned(predictions, index, "v_pred")
+    # The model's own constant offset on recordings whose calibration it was validated with
+    # (`u_ref_offset`, `v_ref_offset`; predictions.reference_offsets): a pretext model's P sits a
+    # cell or two off the reference point at every distance, exactly what a principal-point error
+    # does, so only the offset beyond the model's own is the camera's.
+    ref_u = np.nan_to_num(aligned(predictions, index, "u_ref_offset"), nan=0.0)
+    ref_v = np.nan_to_num(aligned(predictions, index, "v_ref_offset"), nan=0.0)
+    u_pred = aligned(predictions, index, "u_pred") - ref_u
+    v_pred = aligned(predictions, index, "v_pred") - ref_v
     for camera in sorted(index["camera"].unique()):
         sel = (index["camera"] == camera).to_numpy() & confident & index["visible"].to_numpy(bool)
         fit = calibration_fit(
@@ -255,6 +268,7 @@ def calibration_findings(
         summary[str(camera)] = {
             "n": fit.n,
             "offset_px": fit.offset_px,
+            "model_offset_px": (float(np.mean(ref_u[sel])), float(np.mean(ref_v[sel]))),
             "ci_u": fit.ci_u,
             "ci_v": fit.ci_v,
             "depth_term": fit.depth_term,
@@ -269,7 +283,7 @@ def calibration_findings(
                 score=fit.share_above,
                 explanation=(
                     f"the model's position sits ({cu:+.1f}, {cv:+.1f}) px from the projection at "
-                    f"every distance (95% CI u {fit.ci_u[0]:+.1f} .. {fit.ci_u[1]:+.1f}, "
+                    f"every distance, beyond its own offset on its validation data (95% CI u {fit.ci_u[0]:+.1f} .. {fit.ci_u[1]:+.1f}, "
                     f"v {fit.ci_v[0]:+.1f} .. {fit.ci_v[1]:+.1f}; {fit.n} confident in-view "
                     f"frames of {camera}): {camera}'s calibration (principal point or camera "
                     f"mount rotation) may be off by about ({-cu:+.1f}, {-cv:+.1f}) px"
