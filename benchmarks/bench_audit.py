@@ -19,7 +19,8 @@ leaving their findings out of training help?
 (c) runs every audit and prints: recall and precision of the flipped labels on visible, facing LEDs,
     the clock offset against the injected one, the mocap dropouts found, and the findings on the
     clean twin (same predictions, since the frames are the same: every finding there is false)
-(d) trains again with the exported exclusion list (rows with a finding scoring >= 0.5) and prints
+(d) trains again with the exported exclusion list (rows with a finding of the label kinds,
+    `--exclude-kinds`, scoring >= 0.5) and prints
     E_uv / E_psi of both models on the test split of the clean twin, side by side (`--no-retrain`
     skips it); `--init-from CKPT` fine-tunes that model on the faulty recording instead of training
     from scratch (with and without the list, `--replicas` seeds each), and prints the starting
@@ -353,6 +354,13 @@ def audit(path: Path, predictions: pd.DataFrame, config: AuditConfig) -> tuple:
         )
 
 
+# (d)'s exclusion list by default: the findings about the label streams training reads (LED
+# labels and the mocap behind the in-view filter). The projection findings of a model whose
+# presence score is weak are mostly its own misses (683 on the clean twin with the 20-epoch
+# Table I model): excluding them took the hard frames out and made (d) worse (docs/audits.md).
+LABEL_KINDS = ("led_label", "led_lag", "mocap_gap", "mocap_jump", "mocap_held")
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -393,6 +401,11 @@ def main() -> int:
         "--finetune-epochs", type=int, default=5, help="epochs of each (d) fine-tuning"
     )
     parser.add_argument("--replicas", type=int, default=1, help="(d) seeds with and without")
+    parser.add_argument(
+        "--exclude-kinds",
+        default=",".join(LABEL_KINDS),
+        help="(d) excludes rows with findings of these kinds (comma-separated; '' = every kind)",
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/audit"))
     args = parser.parse_args()
     name = "quick" if args.quick else "cpu"
@@ -449,7 +462,8 @@ def main() -> int:
     mocap = dropouts_found(result.findings, faulty_cfg.faults.mocap_dropouts, START_NS, robots)
 
     twin = clean_findings(clean_result.findings, truth)
-    rule = ExclusionRule("score", 0.5)
+    kinds = tuple(k for k in args.exclude_kinds.split(",") if k)
+    rule = ExclusionRule("score", 0.5, kinds=kinds)
     rows = store.excluded_rows(faulty.name, rule)
     report(name, minutes, args.folds, time.perf_counter() - started, leds, result, mocap, twin,
            notes)  # fmt: skip
@@ -470,7 +484,7 @@ def main() -> int:
         }
     elapsed = time.perf_counter() - started
 
-    report_training(len(rows), errors, elapsed)
+    report_training(len(rows), errors, elapsed, rule.describe())
     numbers = {
         "setting": name, "minutes": minutes, "folds": args.folds, "seconds": elapsed,
         "led": leds, "clock_offsets": result.summary.get("clock_offsets"), "mocap": mocap,
@@ -510,11 +524,11 @@ def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> 
         print(f"note: {note}", flush=True)
 
 
-def report_training(n_excluded: int, errors: dict, elapsed: float) -> None:
+def report_training(n_excluded: int, errors: dict, elapsed: float, rule: str) -> None:
     if not errors:
         print(f"\n(d) skipped; the exclusion list has {n_excluded} rows ({elapsed / 60:.1f} min)")
         return
-    print(f"\ntraining without / with the exclusion list ({n_excluded} rows with a finding >= 0.5), "
+    print(f"\ntraining without / with the exclusion list ({n_excluded} rows: {rule}), "
           "test split of the clean twin:")  # fmt: skip
     print(f"  {'model':<24} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC")
     for label, s in errors.items():
