@@ -277,12 +277,10 @@ class Launcher:
         return name, config
 
     def _runs_file(self, file_id: Any, field: str) -> str:
+        """The file of an id below the runs folder (an exclusion list)."""
         if not isinstance(file_id, str):
             raise ConfigError(f"expected a file id below the runs folder, got {file_id!r}", field)
-        try:
-            return str(resolve_id(self.runs_dir, file_id, "", "file"))
-        except (PathRefused, NotListed) as exc:
-            raise ConfigError(str(exc), field=field) from exc
+        return str(_resolve(self.runs_dir, file_id, "", "file", "runs", field))
 
     def _checkpoint(self, checkpoint_id: Any, field: str) -> Path:
         """The file of a checkpoint id (a .safetensors path below the runs folder)."""
