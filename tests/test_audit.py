@@ -386,6 +386,7 @@ def test_a_constant_offset_is_a_calibration_finding() -> None:
     assert cu == pytest.approx(-6.0, abs=1.0) and cv == pytest.approx(4.0, abs=1.0)
     assert summary["RM1"]["depth_term"][1] == pytest.approx(-5.0, abs=1.5)
     assert "RM1's calibration" in findings[0].explanation and findings[0].score > 0.9
+    assert "beyond its own offset" not in findings[0].explanation  # no reference given
 
 
 def test_the_model_s_own_offset_on_its_validation_data_is_not_the_calibration() -> None:
@@ -405,6 +406,7 @@ def test_the_model_s_own_offset_on_its_validation_data_is_not_the_calibration() 
         index, pred, np.ones(len(index)), {"RM1": 160}
     )
     assert len(findings) == 1 and summary["RM1"]["offset_px"][0] == pytest.approx(5.0, abs=1.0)
+    assert "beyond its own offset" in findings[0].explanation
 
 
 def test_an_offset_that_falls_with_distance_is_the_model_not_the_calibration() -> None:

@@ -250,7 +250,7 @@ def calibration_findings(
     summary: dict[str, dict[str, Any]] = {}
     confident = np.nan_to_num(sees, nan=0.0) >= 0.5
     # The model's own constant offset on recordings whose calibration it was validated with
-    # (`u_ref_offset`, `v_ref_offset`; predictions.reference_offsets): a pretext model's P sits a
+    # (`u_ref_offset`, `v_ref_offset`; predictions.reference_offset): a pretext model's P sits a
     # cell or two off the reference point at every distance, exactly what a principal-point error
     # does, so only the offset beyond the model's own is the camera's.
     ref_u = np.nan_to_num(aligned(predictions, index, "u_ref_offset"), nan=0.0)
@@ -277,13 +277,18 @@ def calibration_findings(
         if not fit.significant:
             continue
         cu, cv = fit.offset_px
+        beyond = (
+            ", beyond its own offset on its validation data"
+            if np.any(ref_u[sel]) or np.any(ref_v[sel])
+            else ""
+        )
         findings.append(
             Finding(
                 kind=CALIBRATION,
                 score=fit.share_above,
                 explanation=(
                     f"the model's position sits ({cu:+.1f}, {cv:+.1f}) px from the projection at "
-                    f"every distance, beyond its own offset on its validation data (95% CI u {fit.ci_u[0]:+.1f} .. {fit.ci_u[1]:+.1f}, "
+                    f"every distance{beyond} (95% CI u {fit.ci_u[0]:+.1f} .. {fit.ci_u[1]:+.1f}, "
                     f"v {fit.ci_v[0]:+.1f} .. {fit.ci_v[1]:+.1f}; {fit.n} confident in-view "
                     f"frames of {camera}): {camera}'s calibration (principal point or camera "
                     f"mount rotation) may be off by about ({-cu:+.1f}, {-cv:+.1f}) px"
