@@ -53,33 +53,37 @@ def normalize_p(
     raise ValueError(f"p_norm must be 'softmax' or 'sum', got {mode!r}")
 
 
-def position(p: Tensor, stride: Stride, refine: bool = False) -> Tensor:
-    """(B, 2) image position (u, v) [input px] of the maximum of a position map p (B, h, w).
+def position(p_logit: Tensor, stride: Stride, refine: bool = False) -> Tensor:
+    """(B, 2) image position (u, v) [input px] of the maximum of the position logits (B, h, w).
 
-    Any monotone map gives the same argmax (p_logit, sigmoid p, or P_n). The default returns the
-    argmax cell's centre, as the paper. `refine=True` replaces it with the p-weighted mean of the
-    cell centres in the 3x3 neighbourhood of the argmax (clipped at the border): a sub-cell
-    estimate that stays local, so a second blob elsewhere cannot pull it.
+    The argmax is taken on the logits, not on P = sigmoid(logit): float32's sigmoid rounds every
+    logit above about 17 to exactly 1.0, and with the recipe's gain of 4 most frames of a trained
+    Pretext model had several cells at 1.0, among which argmax took the first in row-major order
+    (the top-left one; docs/results.md). The default returns the argmax cell's centre, as the
+    paper. `refine=True` replaces it with the mean of the cell centres in the 3x3 neighbourhood
+    of the argmax (clipped at the border), weighted by P_n restricted to it (the softmax of those
+    logits): a sub-cell estimate that stays local, so a second blob elsewhere cannot pull it.
     """
-    B, h, w = p.shape
+    B, h, w = p_logit.shape
     sy, sx = stride_pair(stride)
-    flat_index = p.flatten(1).argmax(dim=1)
+    flat_index = p_logit.flatten(1).argmax(dim=1)
     i, j = flat_index // w, flat_index % w
     if not refine:
-        return torch.stack([(j + 0.5) * sx, (i + 0.5) * sy], dim=1).to(p.dtype)
+        return torch.stack([(j + 0.5) * sx, (i + 0.5) * sy], dim=1).to(p_logit.dtype)
 
-    offsets = torch.arange(-1, 2, device=p.device)
+    offsets = torch.arange(-1, 2, device=p_logit.device)
     rows = (i[:, None] + offsets[None]).clamp(0, h - 1)  # (B, 3); clipped rows repeat the border
     cols = (j[:, None] + offsets[None]).clamp(0, w - 1)
     valid_r = (i[:, None] + offsets[None] >= 0) & (i[:, None] + offsets[None] < h)
     valid_c = (j[:, None] + offsets[None] >= 0) & (j[:, None] + offsets[None] < w)
-    batch = torch.arange(B, device=p.device)[:, None, None]
-    patch = p[batch, rows[:, :, None], cols[:, None, :]]  # (B, 3, 3)
-    weight = patch.clamp_min(0) * (valid_r[:, :, None] & valid_c[:, None, :])
-    weight = weight / weight.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+    batch = torch.arange(B, device=p_logit.device)[:, None, None]
+    patch = p_logit[batch, rows[:, :, None], cols[:, None, :]]  # (B, 3, 3)
+    valid = valid_r[:, :, None] & valid_c[:, None, :]
+    patch = patch.masked_fill(~valid, float("-inf"))
+    weight = torch.softmax(patch.flatten(1), dim=1).view_as(patch)
     u = ((weight.sum(dim=1) * (cols + 0.5)).sum(dim=1)) * sx
     v = ((weight.sum(dim=2) * (rows + 0.5)).sum(dim=1)) * sy
-    return torch.stack([u, v], dim=1).to(p.dtype)
+    return torch.stack([u, v], dim=1).to(p_logit.dtype)
 
 
 def heading(p_n: Tensor, sin: Tensor, cos: Tensor) -> Tensor:
@@ -122,7 +126,7 @@ class Readout:
     def __call__(self, out: ModelOutput) -> ReadoutResult:
         p_n = normalize_p(out[P_LOGIT], out[P], self.p_norm, temperature=self.temperature)
         return ReadoutResult(
-            uv=position(p_n, self.stride, refine=self.refine),
+            uv=position(out[P_LOGIT], self.stride, refine=self.refine),
             psi=heading(p_n, out[SIN], out[COS]),
             led_prob=led_probabilities(p_n, out[LED]),
             p_n=p_n,

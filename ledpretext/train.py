@@ -270,7 +270,7 @@ def predict(
         image = frames.images[idx].to(device).float().div_(255.0)
         out = model(image)
         p_n = readout.normalize_p(out.p_logit, out.p, p_norm)
-        uv = readout.position(out.p, stride, refine=refine)
+        uv = readout.position(out.p_logit, stride, refine=refine)
         outputs["u"].append(uv[:, 0].cpu().numpy())
         outputs["v"].append(uv[:, 1].cpu().numpy())
         outputs["psi"].append(readout.heading(p_n, out.sin, out.cos).cpu().numpy())

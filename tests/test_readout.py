@@ -41,24 +41,34 @@ def test_unknown_mode_raises() -> None:
 
 
 def test_position_returns_cell_centre() -> None:
-    p = torch.zeros(2, 45, 80)
-    p[0, 10, 30] = 1.0
-    p[1, 44, 0] = 1.0
-    uv = position(p, 8)
+    p_logit = torch.full((2, 45, 80), -10.0)
+    p_logit[0, 10, 30] = 3.0
+    p_logit[1, 44, 0] = 3.0
+    uv = position(p_logit, 8)
     assert uv.tolist() == [[30.5 * 8, 10.5 * 8], [0.5 * 8, 44.5 * 8]]
     # Anisotropic stride (sy, sx).
-    assert position(p[:1], (4, 8)).tolist() == [[30.5 * 8, 10.5 * 4]]
+    assert position(p_logit[:1], (4, 8)).tolist() == [[30.5 * 8, 10.5 * 4]]
+
+
+def test_position_reads_the_logits_where_sigmoid_saturates() -> None:
+    # Both cells have P = sigmoid(logit) = 1.0 exactly in float32; the argmax of P would take the
+    # first (top-left) one. The logits keep them apart.
+    p_logit = torch.full((1, 4, 6), -5.0)
+    p_logit[0, 0, 0], p_logit[0, 3, 5] = 30.0, 40.0
+    assert torch.sigmoid(p_logit)[0, 0, 0] == torch.sigmoid(p_logit)[0, 3, 5] == 1.0
+    assert position(p_logit, 8).tolist() == [[5.5 * 8, 3.5 * 8]]
+    assert position(p_logit, 8, refine=True).tolist() == [[5.5 * 8, 3.5 * 8]]
 
 
 def test_refined_position_moves_toward_heavier_neighbour() -> None:
-    p = torch.zeros(1, 10, 10)
-    p[0, 5, 5], p[0, 5, 6] = 1.0, 1.0 - 1e-3  # argmax at (5, 5), nearly tied with its right cell
-    p[0, 0, 0] = 0.9  # a far blob must not pull the estimate
-    u, v = position(p, 8, refine=True)[0].tolist()
+    p_logit = torch.full((1, 10, 10), -30.0)
+    p_logit[0, 5, 5], p_logit[0, 5, 6] = 5.0, 5.0 - 1e-3  # argmax at (5, 5), tied with its right
+    p_logit[0, 0, 0] = 4.9  # a far blob must not pull the estimate
+    u, v = position(p_logit, 8, refine=True)[0].tolist()
     assert u == pytest.approx(6.0 * 8, abs=0.1) and v == pytest.approx(5.5 * 8)
     # A single peak at the border stays at its cell centre.
-    q = torch.zeros(1, 4, 4)
-    q[0, 0, 0] = 1.0
+    q = torch.full((1, 4, 4), -30.0)
+    q[0, 0, 0] = 5.0
     assert position(q, 8, refine=True)[0].tolist() == [4.0, 4.0]
 
 

@@ -106,7 +106,7 @@ class LoadedModel:
         with self.lock:  # one forward at a time per model: CPU threads are few
             out = self.model(batch)
         p_n = readout.normalize_p(out.p_logit, out.p, self.p_norm)  # type: ignore[arg-type]
-        uv = readout.position(out.p, self.model.stride)
+        uv = readout.position(out.p_logit, self.model.stride)
         psi = readout.heading(p_n, out.sin, out.cos)
         led_prob = readout.led_probabilities(p_n, out.led)
         sy, sx = readout.stride_pair(self.model.stride)

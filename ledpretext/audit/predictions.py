@@ -260,7 +260,7 @@ def _predict(
         with torch.no_grad():
             out = model(tensor)
             p_n = readout.normalize_p(out.p_logit, out.p, p_norm)  # type: ignore[arg-type]
-            uv = readout.position(out.p, model.stride).cpu().numpy()
+            uv = readout.position(out.p_logit, model.stride).cpu().numpy()
             psi = readout.heading(p_n, out.sin, out.cos).cpu().numpy()
             leds = readout.led_probabilities(p_n, out.led).cpu().numpy()
             peak = peak_mass(p_n).cpu().numpy()

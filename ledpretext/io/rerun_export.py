@@ -157,7 +157,7 @@ class _Predictor:
         with torch.no_grad():
             out = self.model(batch)
         p_n = readout.normalize_p(out.p_logit, out.p, self.p_norm)  # type: ignore[arg-type]
-        uv = readout.position(out.p, self.model.stride).cpu().numpy()
+        uv = readout.position(out.p_logit, self.model.stride).cpu().numpy()
         psi = readout.heading(p_n, out.sin, out.cos).cpu().numpy()
         led_prob = readout.led_probabilities(p_n, out.led).cpu().numpy()
         p, sin, cos, led = (x.cpu().numpy() for x in (out.p, out.sin, out.cos, out.led))
