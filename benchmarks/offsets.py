@@ -1,11 +1,13 @@
 """Where P's peak sits relative to the ground truth: per run, the median offset (du, dv) of the
-predicted from the true image position, the error with that offset removed, and both by distance.
+predicted from the true image position, the error with that offset removed, and both by distance
+and by the side of the robot the camera sees (the true viewing heading).
 
     python benchmarks/offsets.py benchmarks/out/table/cpu/runs/pretext_r0 [RUN ...]
 
 Reads each run's `eval/test/per_sample.parquet` (written by `ledpretext eval` and the Table I
 benchmark). A constant offset at every distance is a bias of where the model puts P (a part of the
-robot, or a cell beside it), not noise; docs/results.md discusses what the runs showed.
+robot, or a cell beside it), not noise; one that changes with the heading is P tracking a
+different part of the robot from each side. docs/results.md discusses what the runs showed.
 """
 
 from __future__ import annotations
@@ -18,8 +20,11 @@ import numpy as np
 import pandas as pd
 
 
-def offsets(table: pd.DataFrame, bins: int = 5) -> tuple[dict, pd.DataFrame]:
-    """Summary and per-distance-bin figures of the visible rows of a per-sample table."""
+def offsets(table: pd.DataFrame, bins: int = 5) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
+    """Summary, per-distance-bin and per-heading-bin figures of the visible rows of a per-sample
+    table. "E_uv_view_offset_removed" removes from each row the median offset of its 45-degree
+    heading bin as a fixed 3D offset (the pixel offset times the depth, binned, divided by the
+    row's depth): what is left once P may sit on another, fixed part of the robot per side."""
     v = table[table["visible"]].copy()
     v["du"], v["dv"] = v.u_pred - v.u_true, v.v_pred - v.v_true
     mu, mv = float(v.du.median()), float(v.dv.median())
@@ -36,7 +41,17 @@ def offsets(table: pd.DataFrame, bins: int = 5) -> tuple[dict, pd.DataFrame]:
     by_depth = v.groupby("depth [m]", observed=True).agg(
         n=("E_uv", "size"), E_uv=("E_uv", "median"), du=("du", "median"), dv=("dv", "median")
     )
-    return summary, by_depth
+    v["psi [deg]"] = pd.cut(np.degrees(v.psi_true), np.arange(-180, 181, 45), include_lowest=True)
+    side = v.groupby("psi [deg]", observed=True)
+    by_heading = side.agg(
+        n=("E_uv", "size"), E_uv=("E_uv", "median"), du=("du", "median"), dv=("dv", "median")
+    )
+    mu_3d = (v.du * v.depth).groupby(v["psi [deg]"], observed=True).transform("median")
+    mv_3d = (v.dv * v.depth).groupby(v["psi [deg]"], observed=True).transform("median")
+    summary["E_uv_view_offset_removed"] = float(
+        np.median(np.hypot(v.du - mu_3d / v.depth, v.dv - mv_3d / v.depth))
+    )
+    return summary, by_depth, by_heading
 
 
 def main() -> int:
@@ -51,13 +66,15 @@ def main() -> int:
         if not path.is_file():
             print(f"{run}: no {path.relative_to(run)} (evaluate the run first)", file=sys.stderr)
             return 2
-        s, by_depth = offsets(pd.read_parquet(path), args.bins)
+        s, by_depth, by_heading = offsets(pd.read_parquet(path), args.bins)
         print(
             f"{run}: E_uv {s['E_uv']:.1f} px, E_psi {s['E_psi']:.1f} deg, median offset "
             f"({s['du']:+.1f}, {s['dv']:+.1f}) px, offset removed {s['E_uv_offset_removed']:.1f} px, "
+            f"per-side offset removed {s['E_uv_view_offset_removed']:.1f} px, "
             f"{s['share_below_30']:.1%} under 30 px ({s['n']} visible)"
         )
         print(by_depth.round(1).to_string(), end="\n\n")
+        print(by_heading.round(1).to_string(), end="\n\n")
     return 0
 
 
