@@ -300,5 +300,7 @@ def test_run_audit_with_a_checkpoint_predicts_every_row(
     _, copy = run_audit(site.data / site.recording, config)
     assert copy.summary["predictions"]["held_out_share"] == 0.0
     assert "elsewhere" in copy.summary["checkpoint_notes"][0]
-    # The original is another file: the model's own offset comes from its validation rows there.
+    # The original is another file: the model's own offset comes from its rows there (one
+    # recording: no spread between recordings to tolerate).
     assert "own offset on" in copy.summary["checkpoint_notes"][1]
+    assert "too few recordings for its spread" in copy.summary["checkpoint_notes"][1]

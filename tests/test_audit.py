@@ -4,6 +4,7 @@ CLI on small recordings."""
 
 from __future__ import annotations
 
+import dataclasses
 import sqlite3
 from dataclasses import dataclass
 from pathlib import Path
@@ -17,7 +18,7 @@ from ledpretext.audit import datafaults, leds, mocap, projection
 from ledpretext.audit.exclusions import format_exclusion_list, write_exclusion_list
 from ledpretext.audit.findings import KINDS, Finding
 from ledpretext.audit.labelnoise import auc, label_error_posterior, logit
-from ledpretext.audit.predictions import aligned, assign_models, ensemble_leds
+from ledpretext.audit.predictions import aligned, assign_models, between_rooms, ensemble_leds
 from ledpretext.audit.run import AuditConfig, audit_index
 from ledpretext.audit.store import AuditStore, ExclusionRule
 from ledpretext.data import read_exclusions
@@ -407,6 +408,56 @@ def test_the_model_s_own_offset_on_its_validation_data_is_not_the_calibration() 
     )
     assert len(findings) == 1 and summary["RM1"]["offset_px"][0] == pytest.approx(5.0, abs=1.0)
     assert "beyond its own offset" in findings[0].explanation
+
+
+def test_an_offset_within_how_far_the_model_s_own_moves_between_rooms_is_tolerated() -> None:
+    # The model's offset is (-6, +4) px on average over its rooms and moves by +-8 px between
+    # them: (+5, 0) px more on the audited camera is the model, (+20, 0) px is the camera.
+    for extra, found in ((5.0, False), (20.0, True)):
+        index, pred = calibration_case((-6.0 + extra, 4.0), (3.0, -5.0))
+        pred["u_ref_offset"], pred["v_ref_offset"] = -6.0, 4.0
+        pred["u_ref_tolerance"], pred["v_ref_tolerance"] = 8.0, 8.0
+        findings, summary = projection.calibration_findings(
+            index, pred, np.ones(len(index)), {"RM1": 160}
+        )
+        assert summary["RM1"]["model_tolerance_px"] == pytest.approx((8.0, 8.0))
+        assert summary["RM1"]["offset_px"][0] == pytest.approx(extra, abs=1.0)
+        assert bool(findings) is found and summary["RM1"]["significant"] is found
+    assert "moves between them (+-8.0, +-8.0 px)" in findings[0].explanation
+
+
+def test_an_offset_beyond_the_tolerance_counts_only_when_its_interval_clears_it() -> None:
+    def fit(ci_u: tuple[float, float]) -> projection.CalibrationFit:
+        return projection.CalibrationFit(
+            camera="RM1",
+            n=100,
+            offset_px=(10.0, 0.0),
+            ci_u=ci_u,
+            ci_v=(-1.0, 1.0),
+            depth_term=(0.0, 0.0),
+            share_above=0.5,
+            bound_px=3.2,
+            example_row=0,
+            tolerance_px=(8.0, 8.0),
+        )
+
+    assert not fit((5.0, 15.0)).significant  # +10 px, but the fit may be +5: within +-8
+    assert fit((9.0, 11.0)).significant
+    assert dataclasses.replace(fit((5.0, 15.0)), tolerance_px=(0.0, 0.0)).significant
+
+
+def test_between_rooms_is_a_prediction_interval_over_recordings() -> None:
+    c = np.array([[0.01, 0.03], [0.02, 0.05], [0.03, 0.04], [0.02, 0.04]])
+    offset, tolerance = between_rooms(c)
+    assert offset == pytest.approx((0.02, 0.04))
+    # t(0.975, 3) = 3.182; sd 0.00816 on both axes; sqrt(1 + 1/4)
+    assert tolerance == pytest.approx((3.182 * 0.008165 * 1.118,) * 2, rel=1e-3)
+    # Two recordings say nothing about the spread: no tolerance.
+    assert between_rooms(c[:2])[1] == (0.0, 0.0)
+    # Beyond on one axis is beyond; no tolerance tolerates nothing.
+    inside_outside = np.array([[0.8, 0.8], [1.2, 0.1], [0.0, -1.5]])
+    assert projection.beyond_tolerance(inside_outside, (1.0, 1.0)).tolist() == [False, True, True]
+    assert projection.beyond_tolerance(inside_outside[:1], (0.0, 0.0)).tolist() == [True]
 
 
 def test_an_offset_that_falls_with_distance_is_the_model_not_the_calibration() -> None:

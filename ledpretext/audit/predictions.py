@@ -10,7 +10,8 @@ A predictions table has one row per index row it covers:
 | `led_<name>_prob` | LED-on probability readout |
 | `p_peak` | share of P_n's mass in the 3x3 cells around its argmax: how sure the model is that a robot is there (P_n is a softmax over cells, so it always sums to one) |
 | `held_out` | the model that made this prediction did not train on this row |
-| `u_ref_offset`, `v_ref_offset` | that model's own constant offset from the reference point on its validation rows [recording px] (0 where it has none; `reference_offset`) |
+| `u_ref_offset`, `v_ref_offset` | that model's own constant offset from the reference point on the recordings of its data config [recording px] (0 where it has none; `reference_offset`) |
+| `u_ref_tolerance`, `v_ref_tolerance` | how far that offset moves between those recordings: a 95% prediction interval's half-width [recording px] (0 where unknown) |
 
 `predict_rows` makes one from checkpoints; tests and other callers may build one by hand (only the
 columns an audit reads are needed). With several checkpoints each row is predicted by the first
@@ -27,6 +28,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import torch
+from scipy import stats
 from tqdm import tqdm
 
 from ledpretext import readout
@@ -146,72 +148,121 @@ def predict_rows(
         )
     for j, column in enumerate(columns):
         out[column] = values[:, j]
-    shares = []
+    refs = []
     for path, ckpt in zip(checkpoints, ckpts, strict=True):
-        share, note = reference_offset(ckpt, Path(rec.path), device, batch_size)
-        shares.append(share or (0.0, 0.0))
-        notes.append(f"{path}: {note}")
+        ref = reference_offset(ckpt, Path(rec.path), device, batch_size)
+        refs.append(ref)
+        notes.append(f"{path}: {ref.note}")
     widths = np.array([rec.cameras[c].width for c in index["camera"]], np.float64)
     heights = np.array([rec.cameras[c].height for c in index["camera"]], np.float64)
-    share_of_row = np.array(shares)[model_of_row]
-    out["u_ref_offset"] = share_of_row[:, 0] * widths
-    out["v_ref_offset"] = share_of_row[:, 1] * heights
+    offset = np.array([r.offset for r in refs])[model_of_row]
+    tolerance = np.array([r.tolerance for r in refs])[model_of_row]
+    out["u_ref_offset"] = offset[:, 0] * widths
+    out["v_ref_offset"] = offset[:, 1] * heights
+    out["u_ref_tolerance"] = tolerance[:, 0] * widths
+    out["v_ref_tolerance"] = tolerance[:, 1] * heights
     return out, notes
 
 
-def reference_offset(
-    ckpt: Checkpoint, audited: Path, device: str | torch.device, batch_size: int = 64
-) -> tuple[tuple[float, float] | None, str]:
-    """The checkpoint's constant offset from the reference point on its validation rows with a
-    visible peer, as shares of the image width and height, and a note saying where it came from.
+@dataclass(frozen=True)
+class ReferenceOffset:
+    """A checkpoint's own constant offset from the reference point, as shares of the image
+    width and height, and how far it moves between recordings (0, 0 where unknown)."""
 
-    The constant c of d = c + k / depth (projection.fit_offsets), on validation recordings other
-    than the audited one: a pretext model's P sits a cell or two off the reference point at every
-    distance, which the calibration audit would otherwise report as the camera's. The audit then
-    asks whether the audited camera differs from the recordings the model was validated on.
-    None (no correction) when those recordings are not here or have no such rows.
+    offset: tuple[float, float] = (0.0, 0.0)
+    tolerance: tuple[float, float] = (0.0, 0.0)  # 95% prediction interval's half-width, per axis
+    rooms: int = 0
+    note: str = "no reference offset"
+    per_recording: tuple[tuple[float, float], ...] = ()  # each recording's own c, same units
+
+
+def reference_offset(
+    ckpt: Checkpoint,
+    audited: Path,
+    device: str | torch.device,
+    batch_size: int = 64,
+    rows_per_recording: int = 600,
+) -> ReferenceOffset:
+    """The checkpoint's constant offset from the reference point on the recordings it was trained
+    and validated with (other than the audited one), and how much it varies between them.
+
+    The constant c of d = c + k / depth (projection.fit_offsets), per recording, on up to
+    `rows_per_recording` visible rows spread over it (training rows too: c is where on the robot
+    P sits, a habit of the model, not a memorized label). A pretext model's P sits a cell or two
+    off the reference point at every distance, which the calibration audit would otherwise report
+    as the camera's; and where it sits moves between rooms (with the sides of the robot each
+    room shows; docs/audits.md), so the audit needs that spread too. The offset is the mean over recordings, the tolerance the
+    half-width of a 95% prediction interval for one more recording (Student's t, three recordings
+    at least): the audit then asks whether the audited camera is off by more than this model's
+    offset moves between rooms. No correction when those recordings are not here.
     """
     from ledpretext.audit.projection import fit_offsets, robust_rows  # it imports `aligned`
 
     try:
         data = from_dict(DataConfig, ckpt.config.get("data", {}), prefix="data.")
     except ConfigError as exc:
-        return None, f"no reference offset (unreadable data config: {exc})"
-    du, dv, depth, widths, heights = [], [], [], [], []
+        return ReferenceOffset(note=f"no reference offset (unreadable data config: {exc})")
+    per_room: list[np.ndarray] = []
+    n_rows = 0
     with tqdm(disable=True) as bar:
         for path in data.all_recordings():
             if _same_file(Path(path), audited) or not Path(path).is_file():
                 continue
             try:
                 with Recording.open(Path(path)) as rec:
-                    table = split_index(rec, data)
-                    rows = np.flatnonzero(
-                        (table["split"] == "val").to_numpy() & table["visible"].to_numpy(bool)
-                    )
-                    if not len(rows):
+                    index = rec.index
+                    rows = np.flatnonzero(index["visible"].to_numpy(bool))
+                    if len(rows) > rows_per_recording:
+                        rows = rows[np.linspace(0, len(rows) - 1, rows_per_recording).astype(int)]
+                    if len(rows) < 30:
                         continue
                     pred = _predict(rec, ckpt, rows, device, batch_size, bar)
-                    cams = table["camera"].to_numpy()[rows]
-                    widths.append([rec.cameras[c].width for c in cams])
-                    heights.append([rec.cameras[c].height for c in cams])
-                    du.append(pred[:, 0] - table["u"].to_numpy()[rows])
-                    dv.append(pred[:, 1] - table["v"].to_numpy()[rows])
-                    depth.append(table["depth"].to_numpy()[rows])
+                    cams = index["camera"].to_numpy()[rows]
+                    w = np.array([rec.cameras[c].width for c in cams], np.float64)
+                    h = np.array([rec.cameras[c].height for c in cams], np.float64)
+                    du = (pred[:, 0] - index["u"].to_numpy()[rows]) / w
+                    dv = (pred[:, 1] - index["v"].to_numpy()[rows]) / h
+                    depth = index["depth"].to_numpy()[rows]
             except LedpretextError:
-                continue  # an unreadable validation recording gives no reference
-    if not du:
-        return None, "no reference offset (no validation rows of other recordings here)"
-    u, v, d = np.concatenate(du), np.concatenate(dv), np.concatenate(depth)
-    ok = robust_rows(u, v, d)
-    if ok.sum() < 30:
-        return None, f"no reference offset (only {int(ok.sum())} validation rows)"
-    w, h = np.concatenate(widths)[ok], np.concatenate(heights)[ok]
-    c, _ = fit_offsets(u[ok] / w, v[ok] / h, 1.0 / d[ok])
+                continue  # an unreadable recording gives no reference
+            # robust_rows works in pixels-like units: judge the rows at the image's scale
+            ok = robust_rows(du * w, dv * h, depth)
+            if ok.sum() < 30:
+                continue
+            per_room.append(fit_offsets(du[ok], dv[ok], 1.0 / depth[ok])[0])
+            n_rows += int(ok.sum())
+    if not per_room:
+        return ReferenceOffset(
+            note="no reference offset (no visible rows of other recordings of its data config here)"
+        )
+    m = len(per_room)
+    offset, tolerance = between_rooms(np.array(per_room))
+    each = tuple((float(cu), float(cv)) for cu, cv in per_room)
     note = (
-        f"own offset on {int(ok.sum())} validation rows: ({c[0]:+.3f}, {c[1]:+.3f}) of the image "
-        "(subtracted before the calibration audit)"
+        f"own offset on {n_rows} rows of {m} recording(s): ({offset[0]:+.3f}, {offset[1]:+.3f}) "
+        "of the image (subtracted before the calibration audit)"
     )
-    return (float(c[0]), float(c[1])), note
+    if m < 3:
+        return ReferenceOffset(
+            offset, rooms=m, note=note + "; too few recordings for its spread", per_recording=each
+        )
+    note += (
+        f"; between recordings it moves by up to ({tolerance[0]:.3f}, {tolerance[1]:.3f}) "
+        "(95% prediction interval), which the audit tolerates"
+    )
+    return ReferenceOffset(offset, tolerance, m, note, each)
+
+
+def between_rooms(c: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:
+    """(m, 2) per-recording offsets -> (mean, half-width of a 95% prediction interval for one
+    more recording), per axis; the half-width is (0, 0) below three recordings (no spread to
+    speak of)."""
+    mean = c.mean(axis=0)
+    m = len(c)
+    if m < 3:
+        return (float(mean[0]), float(mean[1])), (0.0, 0.0)
+    half = stats.t.ppf(0.975, m - 1) * c.std(axis=0, ddof=1) * np.sqrt(1 + 1 / m)
+    return (float(mean[0]), float(mean[1])), (float(half[0]), float(half[1]))
 
 
 def ensemble_leds(probs: np.ndarray) -> np.ndarray:

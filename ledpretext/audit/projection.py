@@ -150,14 +150,27 @@ class CalibrationFit:
     ci_u: tuple[float, float]
     ci_v: tuple[float, float]
     depth_term: tuple[float, float]  # k [px m]: what the model tracks vs the reference point
-    share_above: float  # bootstrap share with |c| above the bound
+    share_above: float  # bootstrap share with |c| above the bound and outside the tolerance
     bound_px: float
     example_row: int
+    tolerance_px: tuple[float, float] = (0.0, 0.0)  # how far the model's own offset moves
 
     @property
     def significant(self) -> bool:
-        excludes_zero = self.ci_u[0] > 0 or self.ci_u[1] < 0 or self.ci_v[0] > 0 or self.ci_v[1] < 0
-        return excludes_zero and float(np.hypot(*self.offset_px)) >= self.bound_px
+        # The 95% interval must clear, on one axis, the range the model's own offset moves in
+        # between recordings (zero where unknown): both the audited camera's fit and the
+        # model's habit are uncertain, and only an offset beyond both is the camera's.
+        tu, tv = self.tolerance_px
+        u0, u1 = self.ci_u
+        v0, v1 = self.ci_v
+        clears = u0 > tu or u1 < -tu or v0 > tv or v1 < -tv
+        return bool(clears and float(np.hypot(*self.offset_px)) >= self.bound_px)
+
+
+def beyond_tolerance(c: np.ndarray, tolerance: tuple[float, float]) -> np.ndarray:
+    """(n, 2) offsets -> (n,) whether each is beyond the tolerance on at least one axis (any
+    nonzero offset is where the tolerance is (0, 0): unknown)."""
+    return np.any(np.abs(c) > np.asarray(tolerance, np.float64), axis=1)
 
 
 def fit_offsets(
@@ -186,13 +199,16 @@ def calibration_fit(
     v_pred: np.ndarray,
     width: int,
     options: ProjectionOptions,
+    tolerance_px: tuple[float, float] = (0.0, 0.0),
 ) -> CalibrationFit | None:
     """The constant offset of one camera's confident in-view rows, with block-bootstrap CIs.
 
     A principal-point (or mount-rotation) error moves every projection by the same pixels; what
     the model localizes instead of the reference point (e.g. the lit LEDs above it) is a fixed
     3D offset, whose image shift falls with distance: the 1/depth term takes it. Rows more than
-    four robust standard deviations off the median are left out (misdetections).
+    four robust standard deviations off the median are left out (misdetections). An offset
+    inside `tolerance_px` (how far the model's own offset moves between recordings) is the
+    model's, not the camera's.
     """
     du = u_pred - part["u"].to_numpy()
     dv = v_pred - part["v"].to_numpy()
@@ -217,7 +233,10 @@ def calibration_fit(
     boot_arr = np.array(boot) if boot else np.zeros((1, 2)) + c
     ci_u = (float(np.percentile(boot_arr[:, 0], 2.5)), float(np.percentile(boot_arr[:, 0], 97.5)))
     ci_v = (float(np.percentile(boot_arr[:, 1], 2.5)), float(np.percentile(boot_arr[:, 1], 97.5)))
-    share = float((np.hypot(boot_arr[:, 0], boot_arr[:, 1]) >= bound).mean())
+    above = (np.hypot(boot_arr[:, 0], boot_arr[:, 1]) >= bound) & beyond_tolerance(
+        boot_arr, tolerance_px
+    )
+    share = float(above.mean())
     residual = np.hypot(du - c[0] - k[0] * inv, dv - c[1] - k[1] * inv)
     offsets = np.hypot(du - c[0], dv - c[1])
     example = int(part["row"].to_numpy()[ok][np.argmin(offsets + residual)])
@@ -231,6 +250,7 @@ def calibration_fit(
         share_above=share,
         bound_px=bound,
         example_row=example,
+        tolerance_px=tolerance_px,
     )
 
 
@@ -252,15 +272,21 @@ def calibration_findings(
     # The model's own constant offset on recordings whose calibration it was validated with
     # (`u_ref_offset`, `v_ref_offset`; predictions.reference_offset): a pretext model's P sits a
     # cell or two off the reference point at every distance, exactly what a principal-point error
-    # does, so only the offset beyond the model's own is the camera's.
+    # does, so only the offset beyond the model's own is the camera's; and beyond how far the
+    # model's own moves between recordings (`u_ref_tolerance`, `v_ref_tolerance`).
     ref_u = np.nan_to_num(aligned(predictions, index, "u_ref_offset"), nan=0.0)
     ref_v = np.nan_to_num(aligned(predictions, index, "v_ref_offset"), nan=0.0)
+    tol_u = np.nan_to_num(aligned(predictions, index, "u_ref_tolerance"), nan=0.0)
+    tol_v = np.nan_to_num(aligned(predictions, index, "v_ref_tolerance"), nan=0.0)
     u_pred = aligned(predictions, index, "u_pred") - ref_u
     v_pred = aligned(predictions, index, "v_pred") - ref_v
     for camera in sorted(index["camera"].unique()):
         sel = (index["camera"] == camera).to_numpy() & confident & index["visible"].to_numpy(bool)
+        tolerance = (
+            (float(np.mean(tol_u[sel])), float(np.mean(tol_v[sel]))) if sel.any() else (0, 0)
+        )
         fit = calibration_fit(
-            index[sel], u_pred[sel], v_pred[sel], widths.get(str(camera), 640), options
+            index[sel], u_pred[sel], v_pred[sel], widths.get(str(camera), 640), options, tolerance
         )
         if fit is None:
             summary[str(camera)] = {"note": "too few confident in-view frames"}
@@ -272,16 +298,22 @@ def calibration_findings(
             "ci_u": fit.ci_u,
             "ci_v": fit.ci_v,
             "depth_term": fit.depth_term,
+            "model_tolerance_px": fit.tolerance_px,
             "significant": fit.significant,
         }
         if not fit.significant:
             continue
         cu, cv = fit.offset_px
         beyond = (
-            ", beyond its own offset on its validation data"
+            ", beyond its own offset on its training and validation recordings"
             if np.any(ref_u[sel]) or np.any(ref_v[sel])
             else ""
         )
+        if any(fit.tolerance_px):
+            beyond += (
+                f" and beyond how far that moves between them (+-{fit.tolerance_px[0]:.1f}, "
+                f"+-{fit.tolerance_px[1]:.1f} px)"
+            )
         findings.append(
             Finding(
                 kind=CALIBRATION,
