@@ -2,7 +2,8 @@
 predicted from the true image position, the error with that offset removed, and both by distance
 and by the side of the robot the camera sees (the true viewing heading).
 
-    python benchmarks/offsets.py benchmarks/out/table/cpu/runs/pretext_r0 [RUN ...]
+    python benchmarks/offsets.py benchmarks/out/table/cpu/runs/pretext_r0 [RUN ...] \
+        [--truth benchmarks/out/table/data/test_10min_seed303_led1s_obst4.truth.parquet]
 
 Reads each run's `eval/test/per_sample.parquet` (written by `ledpretext eval` and the Table I
 benchmark). A constant offset at every distance is a bias of where the model puts P (a part of the
@@ -60,13 +61,23 @@ def main() -> int:
     )
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (with eval/test/)")
     parser.add_argument("--bins", type=int, default=5, help="distance quantile bins")
+    parser.add_argument(
+        "--truth",
+        type=Path,
+        default=None,
+        help="the test recording's renderer truth (<recording>.truth.parquet, written by the "
+        "Table I benchmark beside each recording): also print the errors by how much of the "
+        "peer obstacles hide",
+    )
     args = parser.parse_args()
+    truth = pd.read_parquet(args.truth) if args.truth else None
     for run in args.runs:
         path = run / "eval" / "test" / "per_sample.parquet"
         if not path.is_file():
             print(f"{run}: no {path.relative_to(run)} (evaluate the run first)", file=sys.stderr)
             return 2
-        s, by_depth, by_heading = offsets(pd.read_parquet(path), args.bins)
+        table = pd.read_parquet(path)
+        s, by_depth, by_heading = offsets(table, args.bins)
         print(
             f"{run}: E_uv {s['E_uv']:.1f} px, E_psi {s['E_psi']:.1f} deg, median offset "
             f"({s['du']:+.1f}, {s['dv']:+.1f}) px, offset removed {s['E_uv_offset_removed']:.1f} px, "
@@ -75,7 +86,21 @@ def main() -> int:
         )
         print(by_depth.round(1).to_string(), end="\n\n")
         print(by_heading.round(1).to_string(), end="\n\n")
+        if truth is not None:
+            print(by_occlusion(table, truth).round(1).to_string(), end="\n\n")
     return 0
+
+
+def by_occlusion(table: pd.DataFrame, truth: pd.DataFrame) -> pd.DataFrame:
+    """Errors of the visible rows by the share of the peer's pixels obstacles hide: "visible"
+    is mocap's geometry (inside the image), so a peer fully behind an obstacle still counts, as
+    in the paper's metric, and no model can find it there."""
+    keys = ["t_ns", "camera", "peer"]
+    v = table[table["visible"]].merge(truth[[*keys, "occluded_fraction"]], on=keys, how="left")
+    hidden = pd.cut(v["occluded_fraction"], [-0.01, 0.05, 0.3, 0.7, 1.0])
+    return v.groupby(hidden.rename("hidden share"), observed=True).agg(
+        n=("E_uv", "size"), E_uv=("E_uv", "median"), E_psi=("E_psi", "median")
+    )
 
 
 if __name__ == "__main__":
