@@ -246,7 +246,10 @@ def dropouts_found(found: list, spans_s: tuple, t0_ns: int, robots: list[str]) -
 def split_errors(
     checkpoint: Path, recording: Path, split: SplitConfig, device: torch.device
 ) -> dict:
-    """Median E_uv / E_psi (95% CI) of a checkpoint on the test split of `recording`."""
+    """Median E_uv / E_psi (95% CI) of a checkpoint on the test split of `recording`, and the
+    medians on the visible frames where obstacles hide at most 5% of the peer (`*_unhidden`, from
+    the renderer's truth beside the recording): "visible" is mocap's geometry, and a split whose
+    peer is mostly behind obstacles measures occlusion, not the labels (docs/audits.md)."""
     ckpt = load_checkpoint(checkpoint)
     model, p_norm = load_model(ckpt, device)
     data = DataConfig(recordings=(recording,), split=split)
@@ -257,7 +260,17 @@ def split_errors(
     table = per_sample_table(
         frames, predict(model, frames, p_norm, device=device), ckpt.robot.led_names
     )
-    return summarize(table, n_bootstrap=1000)
+    summary = summarize(table, n_bootstrap=1000)
+    truth_file = recording.with_name(recording.stem + ".truth.parquet")
+    if truth_file.exists():
+        keys = ["t_ns", "camera", "peer"]
+        truth = pd.read_parquet(truth_file, columns=[*keys, "occluded_fraction"])
+        seen = table[table["visible"]].merge(truth, on=keys, how="left")
+        seen = seen[seen["occluded_fraction"] <= 0.05]
+        summary["n_unhidden"] = len(seen)
+        summary["E_uv_median_unhidden"] = float(seen["E_uv"].median())
+        summary["E_psi_median_unhidden"] = float(seen["E_psi"].median())
+    return summary
 
 
 def oracle_predictions(
@@ -530,15 +543,21 @@ def report_training(n_excluded: int, errors: dict, elapsed: float, rule: str) ->
         return
     print(f"\ntraining without / with the exclusion list ({n_excluded} rows: {rule}), "
           "test split of the clean twin:")  # fmt: skip
-    print(f"  {'model':<24} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC")
+    print(f"  {'model':<24} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC  "
+          "E_uv / E_psi, peer <= 5% hidden")  # fmt: skip
     for label, s in errors.items():
+        unhidden = (
+            f"  {s['E_uv_median_unhidden']:6.1f} / {s['E_psi_median_unhidden']:.1f}"
+            if "E_uv_median_unhidden" in s
+            else ""
+        )
         if label.endswith("mean"):  # of the seeds' medians; their CIs do not average
             print(f"  {label:<24} {s['E_uv_median']:6.1f}{'':<18} {s['E_psi_median']:6.1f}"
-                  f"{'':<18} {s['led_auc']:.3f}")  # fmt: skip
+                  f"{'':<18} {s['led_auc']:.3f}{unhidden}")  # fmt: skip
             continue
         print(f"  {label:<24} {s['E_uv_median']:6.1f} [{s['E_uv_median_lo']:.1f}, {s['E_uv_median_hi']:.1f}]"
               f"{'':<5} {s['E_psi_median']:6.1f} [{s['E_psi_median_lo']:.1f}, {s['E_psi_median_hi']:.1f}]"
-              f"{'':<5} {s['led_auc']:.3f}")  # fmt: skip
+              f"{'':<5} {s['led_auc']:.3f}{unhidden}")  # fmt: skip
 
 
 if __name__ == "__main__":
