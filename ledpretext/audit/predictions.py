@@ -171,7 +171,6 @@ class ReferenceOffset:
 
     offset: tuple[float, float] = (0.0, 0.0)
     tolerance: tuple[float, float] = (0.0, 0.0)  # 95% prediction interval's half-width, per axis
-    rooms: int = 0
     note: str = "no reference offset"
     per_recording: tuple[tuple[float, float], ...] = ()  # each recording's own c, same units
 
@@ -190,11 +189,11 @@ def reference_offset(
     `rows_per_recording` visible rows spread over it (training rows too: c is where on the robot
     P sits, a habit of the model, not a memorized label). A pretext model's P sits a cell or two
     off the reference point at every distance, which the calibration audit would otherwise report
-    as the camera's; and where it sits moves between rooms (with the sides of the robot each
-    room shows; docs/audits.md), so the audit needs that spread too. The offset is the mean over recordings, the tolerance the
-    half-width of a 95% prediction interval for one more recording (Student's t, three recordings
-    at least): the audit then asks whether the audited camera is off by more than this model's
-    offset moves between rooms. No correction when those recordings are not here.
+    as the camera's; and where it sits moves between rooms (with the sides of the robot each room
+    shows; docs/audits.md), so the audit needs that spread too. The offset is the mean over
+    recordings, the tolerance the half-width of a 95% prediction interval for one more recording
+    (`between_rooms`): the audit then asks whether the audited camera is off by more than this
+    model's offset moves between rooms. No correction when those recordings are not here.
     """
     from ledpretext.audit.projection import fit_offsets, robust_rows  # it imports `aligned`
 
@@ -235,22 +234,20 @@ def reference_offset(
         return ReferenceOffset(
             note="no reference offset (no visible rows of other recordings of its data config here)"
         )
-    m = len(per_room)
     offset, tolerance = between_rooms(np.array(per_room))
-    each = tuple((float(cu), float(cv)) for cu, cv in per_room)
     note = (
-        f"own offset on {n_rows} rows of {m} recording(s): ({offset[0]:+.3f}, {offset[1]:+.3f}) "
-        "of the image (subtracted before the calibration audit)"
+        f"own offset on {n_rows} rows of {len(per_room)} recording(s): "
+        f"({offset[0]:+.3f}, {offset[1]:+.3f}) of the image (subtracted before the calibration "
+        "audit)"
     )
-    if m < 3:
-        return ReferenceOffset(
-            offset, rooms=m, note=note + "; too few recordings for its spread", per_recording=each
-        )
     note += (
         f"; between recordings it moves by up to ({tolerance[0]:.3f}, {tolerance[1]:.3f}) "
         "(95% prediction interval), which the audit tolerates"
+        if len(per_room) >= 3  # between_rooms' minimum for a spread
+        else "; too few recordings for its spread"
     )
-    return ReferenceOffset(offset, tolerance, m, note, each)
+    each = tuple((float(cu), float(cv)) for cu, cv in per_room)
+    return ReferenceOffset(offset, tolerance, note, each)
 
 
 def between_rooms(c: np.ndarray) -> tuple[tuple[float, float], tuple[float, float]]:

@@ -269,7 +269,7 @@ def calibration_findings(
     findings: list[Finding] = []
     summary: dict[str, dict[str, Any]] = {}
     confident = np.nan_to_num(sees, nan=0.0) >= 0.5
-    # The model's own constant offset on recordings whose calibration it was validated with
+    # The model's own constant offset on the recordings of its data config
     # (`u_ref_offset`, `v_ref_offset`; predictions.reference_offset): a pretext model's P sits a
     # cell or two off the reference point at every distance, exactly what a principal-point error
     # does, so only the offset beyond the model's own is the camera's; and beyond how far the
