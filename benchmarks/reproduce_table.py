@@ -167,7 +167,34 @@ def _train_and_evaluate(config: TrainConfig) -> dict:
         (run_dir / "done").write_text(best.name)
     summary = evaluate(EvalConfig(checkpoint=best, split="test", progress=False))
     summary["train_seconds"] = time.perf_counter() - t0
+    # Also with the test-time flip (our readout, beside the paper's; docs/method.md).
+    flip = evaluate(EvalConfig(checkpoint=best, split="test", flip_tta=True, progress=False))
+    summary["flip"] = {k: flip[k] for k in ("E_uv_median", "E_psi_median")}
     return summary
+
+
+FLIP = " (flip TTA)"
+
+
+def ratio_lines(table: pd.DataFrame) -> list[str]:
+    """Each model's errors as multiples of the Dummy's, and the Pretext's of the Upperbound's
+    with the same readout (the issue's targets and stretch)."""
+    rows = table.set_index("model")
+    dummy = rows.loc["Dummy Mean"]
+    lines = []
+    for name, row in rows.drop(index="Dummy Mean").iterrows():
+        lines.append(
+            f"{name}: E_uv {row['E_uv'] / dummy['E_uv']:.2f}x Dummy, "
+            f"E_psi {row['E_psi'] / dummy['E_psi']:.2f}x Dummy"
+        )
+    for suffix in ("", FLIP):
+        if f"Pretext{suffix}" in rows.index and f"Upperbound{suffix}" in rows.index:
+            p, u = rows.loc[f"Pretext{suffix}"], rows.loc[f"Upperbound{suffix}"]
+            lines.append(
+                f"Pretext{suffix}: E_uv {p['E_uv'] / u['E_uv']:.2f}x Upperbound{suffix}, "
+                f"E_psi {p['E_psi'] / u['E_psi']:.2f}x"
+            )
+    return lines
 
 
 def main() -> int:
@@ -226,13 +253,16 @@ def main() -> int:
     groups: dict[str, list[pd.DataFrame]] = {}
     for config, summary in zip(configs, pool.map(_train_and_evaluate, configs), strict=True):
         kind = config.loss.kind
+        flip = summary["flip"]
         print(
             f"{kind} seed {config.seed}: E_uv {summary['E_uv_median']:.1f} px, "
-            f"E_psi {summary['E_psi_median']:.1f} deg ({summary['train_seconds'] / 60:.1f} min)",
+            f"E_psi {summary['E_psi_median']:.1f} deg ({summary['train_seconds'] / 60:.1f} min); "
+            f"flip TTA {flip['E_uv_median']:.1f} px, {flip['E_psi_median']:.1f} deg",
             flush=True,
         )
-        table = pd.read_parquet(Path(config.run_dir) / "eval" / "test" / "per_sample.parquet")
-        groups.setdefault(kind.capitalize(), []).append(table)
+        for folder, suffix in (("test", ""), ("test_flip", FLIP)):
+            table = pd.read_parquet(Path(config.run_dir) / "eval" / folder / "per_sample.parquet")
+            groups.setdefault(kind.capitalize() + suffix, []).append(table)
     pool.shutdown()
     # Dummy Mean: the training split's mean u, v and circular-mean psi.
     recordings = [Recording.open(p) for p in data.all_recordings()]
@@ -241,17 +271,13 @@ def main() -> int:
     test_frames = load_frames(recordings, data, "test", size, only_visible=False, progress=False)
     dummy = dummy_mean_table(train_frames, test_frames, led_layout(recordings).led_names)
     write_results(out / "runs" / "dummy", dummy, {})
-    groups = {"Dummy Mean": [dummy], **groups}
+    # The paper's readout first, then the same runs read with the test-time flip.
+    order = sorted(groups, key=lambda name: name.endswith(FLIP))
+    groups = {"Dummy Mean": [dummy], **{name: groups[name] for name in order}}
 
     table = table_one(groups)
     markdown = table_markdown(table)
-    dummy_row = table.iloc[0]
-    ratios = []
-    for _, row in table.iloc[1:].iterrows():
-        ratios.append(
-            f"{row['model']}: E_uv {row['E_uv'] / dummy_row['E_uv']:.2f}x Dummy, "
-            f"E_psi {row['E_psi'] / dummy_row['E_psi']:.2f}x Dummy"
-        )
+    ratios = ratio_lines(table)
     point_plot(table, out / "table_plot.png")
     (out / "table.md").write_text(markdown + "\n\n" + "\n".join(ratios) + "\n")
     table.to_csv(out / "table.csv", index=False)

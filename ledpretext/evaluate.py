@@ -16,6 +16,7 @@ import numpy as np
 import pandas as pd
 import torch
 
+from ledpretext.augment import mirror_permutation_for
 from ledpretext.baselines import DummyMean
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
 from ledpretext.configio import from_dict
@@ -35,6 +36,9 @@ class EvalConfig:
     split: Literal["test", "val", "train", "all"] = "test"
     out_dir: Path | None = None  # default: <run dir>/eval/<split>
     refine: bool = False  # sub-cell position refinement (off for the paper's numbers)
+    # Test-time flip: also read each frame mirrored and average the two readouts (off for the
+    # paper's numbers; docs/method.md, "Readouts"). Default folder <run>/eval/<split>_flip.
+    flip_tta: bool = False
     bootstrap: int = 2000  # bootstrap resamples for the 95% confidence intervals
     device: str = "auto"
     progress: bool = True
@@ -123,7 +127,8 @@ def evaluate(config: EvalConfig) -> dict:
     if not bool(frames.visible.any()):
         names = ", ".join(str(p) for p in paths)
         raise RecordingError(f"no frame with a visible peer in the {config.split} split of {names}")
-    pred = predict(model, frames, p_norm, device=device, refine=config.refine)
+    mirror = flip_permutation(ckpt) if config.flip_tta else None
+    pred = predict(model, frames, p_norm, device=device, refine=config.refine, flip_mirror=mirror)
     table = per_sample_table(frames, pred, ckpt.robot.led_names)
     summary = summarize(table, n_bootstrap=config.bootstrap)
     summary |= {
@@ -132,10 +137,21 @@ def evaluate(config: EvalConfig) -> dict:
         "epoch": ckpt.epoch,
         "loss": ckpt.config.get("loss", {}).get("kind", "?"),
         "recordings": [str(p) for p in paths],
+        "flip_tta": config.flip_tta,
     }
-    out_dir = Path(config.out_dir or Path(config.checkpoint).parent / "eval" / config.split)
+    folder = config.split + ("_flip" if config.flip_tta else "")
+    out_dir = Path(config.out_dir or Path(config.checkpoint).parent / "eval" / folder)
     write_results(out_dir, table, summary)
     return summary
+
+
+def flip_permutation(ckpt: Checkpoint) -> np.ndarray:
+    """The checkpoint robot's LED mirror permutation, for the test-time flip; a ConfigError naming
+    `flip_tta` when an LED has no left-right partner (a mirrored frame could not be read)."""
+    try:
+        return mirror_permutation_for(ckpt.robot)
+    except ValueError as exc:
+        raise ConfigError(f"cannot mirror this robot's LEDs: {exc}", field="flip_tta") from exc
 
 
 def eval_split(
@@ -190,6 +206,8 @@ def preflight(config: EvalConfig) -> Checkpoint:
     finally:
         for rec in recordings:
             rec.close()
+    if config.flip_tta:
+        flip_permutation(ckpt)
     return ckpt
 
 

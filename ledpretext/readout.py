@@ -114,6 +114,33 @@ class ReadoutResult:
     p_n: Tensor  # (B, h, w) normalized position belief used for psi and led_prob
 
 
+def flip_average(
+    result: ReadoutResult, mirrored: ReadoutResult, width: float, mirror_perm: Tensor
+) -> ReadoutResult:
+    """Test-time flip: combine the readouts of an image and of its left-right mirror image.
+
+    `mirrored` is the readout of the flipped image, in its own coordinates; it is mapped back
+    (u -> width - u, psi -> -psi, LED l read from its mirror partner mirror_perm[l], P_n flipped)
+    and averaged with `result`: the mean of the two positions, the circular mean of the two
+    headings, the mean of the LED probabilities and of P_n. Why: a trained Pretext model puts P on
+    a part of the robot that depends on which way the image faces (seed 1 of Table I sits left of
+    the centre seen from the front); its mirror image puts it on the other side, so the mean of
+    the two cancels that part of the offset (docs/method.md, "Readouts"). Costs a second forward
+    pass and uses no label.
+    """
+    u = 0.5 * (result.uv[:, 0] + (width - mirrored.uv[:, 0]))
+    v = 0.5 * (result.uv[:, 1] + mirrored.uv[:, 1])
+    s = torch.sin(result.psi) - torch.sin(mirrored.psi)
+    c = torch.cos(result.psi) + torch.cos(mirrored.psi)
+    perm = mirror_perm.to(device=result.led_prob.device, dtype=torch.long)
+    return ReadoutResult(
+        uv=torch.stack([u, v], dim=1),
+        psi=wrap_angle(torch.atan2(s, c)),
+        led_prob=0.5 * (result.led_prob + mirrored.led_prob[:, perm]),
+        p_n=0.5 * (result.p_n + mirrored.p_n.flip(-1)),
+    )
+
+
 @dataclass(frozen=True)
 class Readout:
     """All readouts of a model output with one set of options."""

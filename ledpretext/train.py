@@ -259,22 +259,29 @@ def predict(
     batch_size: int = 64,
     device: torch.device | None = None,
     refine: bool = False,
+    flip_mirror: np.ndarray | None = None,
 ) -> dict[str, np.ndarray]:
-    """Readouts for every frame: position (u, v), heading psi, LED probabilities."""
+    """Readouts for every frame: position (u, v), heading psi, LED probabilities.
+
+    `flip_mirror` (the LED mirror permutation, `mirror_permutation_for`) turns on the test-time
+    flip: each frame is also read mirrored and the two readouts averaged (`readout.flip_average`).
+    """
     device = device or next(model.parameters()).device
     model.eval()
     outputs: dict[str, list[np.ndarray]] = {"u": [], "v": [], "psi": [], "leds": []}
-    stride = model.stride
+    read = readout.Readout(model.stride, p_norm, refine=refine)  # type: ignore[arg-type]
+    mirror = None if flip_mirror is None else torch.as_tensor(flip_mirror, device=device)
     for start in range(0, len(frames), batch_size):
         idx = torch.arange(start, min(start + batch_size, len(frames)))
         image = frames.images[idx].to(device).float().div_(255.0)
-        out = model(image)
-        p_n = readout.normalize_p(out.p_logit, out.p, p_norm)
-        uv = readout.position(out.p_logit, stride, refine=refine)
-        outputs["u"].append(uv[:, 0].cpu().numpy())
-        outputs["v"].append(uv[:, 1].cpu().numpy())
-        outputs["psi"].append(readout.heading(p_n, out.sin, out.cos).cpu().numpy())
-        outputs["leds"].append(readout.led_probabilities(p_n, out.led).cpu().numpy())
+        result = read(model(image))
+        if mirror is not None:
+            mirrored = read(model(image.flip(-1)))
+            result = readout.flip_average(result, mirrored, float(image.shape[-1]), mirror)
+        outputs["u"].append(result.uv[:, 0].cpu().numpy())
+        outputs["v"].append(result.uv[:, 1].cpu().numpy())
+        outputs["psi"].append(result.psi.cpu().numpy())
+        outputs["leds"].append(result.led_prob.cpu().numpy())
     if not len(frames):
         n = frames.leds.shape[1]
         return {"u": np.zeros(0), "v": np.zeros(0), "psi": np.zeros(0), "leds": np.zeros((0, n))}

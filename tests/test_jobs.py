@@ -321,7 +321,7 @@ def test_the_train_form_is_generated_from_train_config() -> None:
     for hidden in ("run_dir", "resume", "progress", "model.n_leds"):
         assert hidden not in fields
     assert {f.path for f in eval_form()} == {
-        "checkpoint", "recordings", "split", "refine", "bootstrap", "device",
+        "checkpoint", "recordings", "split", "refine", "flip_tta", "bootstrap", "device",
     }  # fmt: skip
 
 

@@ -12,6 +12,8 @@ from hypothesis import strategies as st
 from ledpretext.model import MODELS
 from ledpretext.readout import (
     Readout,
+    ReadoutResult,
+    flip_average,
     heading,
     led_probabilities,
     normalize_p,
@@ -109,3 +111,44 @@ def test_readout_on_a_model_output() -> None:
     assert res.uv.shape == (2, 2) and res.psi.shape == (2,) and res.led_prob.shape == (2, 4)
     assert (res.uv[:, 0] < 160).all() and (res.uv[:, 1] < 90).all()
     assert ((res.psi >= -math.pi) & (res.psi < math.pi)).all()
+
+
+def _result(
+    u: float, v: float, psi_deg: float, leds: list[float], p_n: torch.Tensor
+) -> ReadoutResult:
+    return ReadoutResult(
+        uv=torch.tensor([[u, v]]),
+        psi=torch.tensor([math.radians(psi_deg)]),
+        led_prob=torch.tensor([leds]),
+        p_n=p_n[None],
+    )
+
+
+def test_flip_average_cancels_an_offset_tied_to_the_image_side() -> None:
+    # A reader that sits 8 px left of the robot in every image: at u=40 in the image, at
+    # 128 - 40 = 88 in the mirror image, it answers 32 and 80; mapped back, 32 and 48: mean 40.
+    p_n = torch.zeros(3, 4)
+    p_n[1, 0] = 1.0
+    direct = _result(32.0, 20.0, 30.0, [0.9, 0.1, 0.8, 0.2], p_n)
+    mirrored = _result(80.0, 22.0, -50.0, [0.7, 0.3, 0.4, 0.6], p_n)
+    perm = torch.tensor([0, 1, 3, 2])  # bf, bb stay; tl <-> tr
+    both = flip_average(direct, mirrored, 128.0, perm)
+    assert torch.allclose(both.uv, torch.tensor([[40.0, 21.0]]))
+    # Headings 30 and -(-50) = 50 deg: circular mean 40 deg.
+    assert math.isclose(math.degrees(float(both.psi)), 40.0, abs_tol=1e-4)
+    # tl is read as the mirror's tr and vice versa.
+    assert torch.allclose(both.led_prob, torch.tensor([[0.8, 0.2, 0.7, 0.3]]))
+    # P_n of the mirror image is flipped back: its mass at column 0 lands on column 3.
+    assert math.isclose(float(both.p_n[0, 1, 0]), 0.5) and math.isclose(
+        float(both.p_n[0, 1, 3]), 0.5
+    )
+
+
+def test_flip_average_at_the_heading_seam() -> None:
+    p_n = torch.full((2, 2), 0.25)
+    # 170 deg and the mirror's 175 deg, mapped back to -175: the circular mean is 177.5 deg,
+    # where averaging the numbers would give -2.5.
+    direct = _result(10.0, 10.0, 170.0, [0.5], p_n)
+    mirrored = _result(10.0, 10.0, 175.0, [0.5], p_n)
+    both = flip_average(direct, mirrored, 20.0, torch.tensor([0]))
+    assert math.isclose(math.degrees(float(both.psi)), 177.5, abs_tol=1e-4)

@@ -15,7 +15,7 @@ import torch
 from ledpretext.checkpoint import load_checkpoint, save_checkpoint
 from ledpretext.data import DataConfig, SplitConfig
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
-from ledpretext.evaluate import EvalConfig, evaluate, load_model
+from ledpretext.evaluate import EvalConfig, evaluate, flip_permutation, load_model
 from ledpretext.model import ModelConfig, build_model
 from ledpretext.robots import robomaster_s1
 from ledpretext.synth import SynthConfig, generate
@@ -113,6 +113,32 @@ def test_evaluate_writes_per_sample_table_and_summary(
     assert table.loc[~table["visible"], "E_uv"].isna().all()
     # Errors are in the recording's pixels: predictions lie inside its 160x90 image.
     assert table["u_pred"].between(0, 160).all() and table["v_pred"].between(0, 90).all()
+
+
+def test_evaluate_with_the_test_time_flip(trained_run: Path, tmp_path: Path) -> None:
+    ckpt = trained_run / "best.safetensors"
+    evaluate(EvalConfig(checkpoint=ckpt, out_dir=tmp_path, progress=False, bootstrap=50))
+    plain = pd.read_parquet(tmp_path / "per_sample.parquet")
+    summary = evaluate(EvalConfig(checkpoint=ckpt, flip_tta=True, progress=False, bootstrap=50))
+    assert summary["flip_tta"] is True
+    table = pd.read_parquet(trained_run / "eval" / "test_flip" / "per_sample.parquet")
+    assert (table["row"].to_numpy() == plain["row"].to_numpy()).all()  # same frames
+    assert table["u_pred"].between(0, 160).all() and table["v_pred"].between(0, 90).all()
+    # An untrained-ish model is not mirror-equivariant: the mirrored reading moves some positions.
+    assert not np.allclose(table["u_pred"], plain["u_pred"])
+
+
+def test_flip_needs_mirror_partners(trained_run: Path) -> None:
+    ckpt = load_checkpoint(trained_run / "best.safetensors")
+    # Turn tr to face the front: tl (left) has no mirror partner any more.
+    leds = tuple(
+        dataclasses.replace(led, azimuth=0.3) if led.name == "tr" else led
+        for led in ckpt.robot.leds
+    )
+    ckpt.robot = dataclasses.replace(ckpt.robot, leds=leds)
+    with pytest.raises(ConfigError, match="mirror") as info:
+        flip_permutation(ckpt)
+    assert info.value.field == "flip_tta"
 
 
 def test_resume_continues_from_the_last_epoch(tiny_recording: Path, tmp_path: Path) -> None:

@@ -343,6 +343,8 @@ def default_run_name(config: TrainConfig) -> str:
 
 def default_eval_name(checkpoint: Path, config: EvalConfig) -> str:
     parts = [checkpoint.stem, config.split]
+    if config.flip_tta:
+        parts.append("flip")
     if config.recordings:
         parts.append("+".join(Path(p).stem for p in config.recordings))
     return re.sub(r"[^A-Za-z0-9._-]", "_", "-".join(parts))[:80]
