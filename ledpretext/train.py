@@ -7,6 +7,7 @@ anywhere in a pretext run; pose metrics on the validation split are logged for t
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import os
@@ -98,6 +99,9 @@ class OptimConfig:
     restart_steps: int = 500  # when to check, in optimizer steps; 0 = never
     restarts: int = 2  # fresh starts at most, each with seed + 1000 x attempt
     chance_ratio: float = 0.97  # "still at chance": best validation loss above this x ln 2 / n
+    # Weight averaging: validate, select and save an exponential moving average of the weights
+    # (per step, with a warm-up: decay min(ema_decay, (1 + t) / (10 + t)) at step t); 0 = off.
+    ema_decay: float = 0.0
 
 
 def recipe_model() -> ModelConfig:
@@ -162,6 +166,8 @@ class TrainConfig:
         for name in ("restart_steps", "restarts"):
             if getattr(o, name) < 0:
                 raise ConfigError(f"must be >= 0, got {getattr(o, name)}", field=f"optim.{name}")
+        if not 0 <= o.ema_decay < 1:
+            raise ConfigError(f"must be in [0, 1), got {o.ema_decay}", field="optim.ema_decay")
         if not 0 < o.chance_ratio <= 1:
             raise ConfigError(
                 f"must be in (0, 1], got {o.chance_ratio}", field="optim.chance_ratio"
@@ -181,6 +187,7 @@ class TrainConfig:
 
 
 Batch = dict[str, torch.Tensor]
+TRAINED_WEIGHTS = "last.train.safetensors"  # the optimizer's weights when averaging is on
 
 
 def batch_of(frames: FrameSet, idx: torch.Tensor, device: torch.device) -> Batch:
@@ -336,6 +343,7 @@ def train_epoch(
     generator: torch.Generator,
     device: torch.device,
     progress: ProgressLog | None = None,
+    ema: WeightAverage | None = None,
 ) -> dict[str, float]:
     model.train()
     o = config.optim
@@ -371,6 +379,8 @@ def train_epoch(
         if o.grad_clip > 0:
             torch.nn.utils.clip_grad_norm_(model.parameters(), o.grad_clip)
         optimizer.step()
+        if ema is not None:
+            ema.update(model)
         sums["loss"] = sums.get("loss", 0.0) + loss.item()
         sums["heading_mix"] = sums.get("heading_mix", 0.0) + mix
         for name, value in parts.items():
@@ -412,6 +422,38 @@ def with_mirrors(batch: Batch, pairs: int, mirror: torch.Tensor) -> Batch:
     return out
 
 
+class WeightAverage:
+    """An exponential moving average of a model's weights and buffers (BatchNorm statistics too).
+
+    The decay warms up, min(decay, (1 + t) / (10 + t)) after t updates, so the average follows
+    the weights closely early on (the restart-at-chance test judges it after ~500 steps) and
+    averages over about 1 / (1 - decay) steps late in the schedule. Why: a probe averaging the
+    last 6 of 20 epoch checkpoints of a Pretext run (docs/method.md, "Weight averaging").
+    """
+
+    def __init__(self, model: LedFCN, decay: float, updates: int = 0) -> None:
+        self.module = copy.deepcopy(model)
+        for param in self.module.parameters():
+            param.requires_grad_(False)
+        self.decay = decay
+        self.updates = updates
+
+    @torch.no_grad()
+    def update(self, model: LedFCN) -> None:
+        self.updates += 1
+        decay = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        mine, theirs = self.module.state_dict(), model.state_dict()
+        for name, value in mine.items():
+            if value.is_floating_point():
+                value.lerp_(theirs[name], 1.0 - decay)
+            else:
+                value.copy_(theirs[name])  # BatchNorm's batch counter
+
+
+def _ema_or_none(config: TrainConfig, model: LedFCN) -> WeightAverage | None:
+    return WeightAverage(model, config.optim.ema_decay) if config.optim.ema_decay > 0 else None
+
+
 def train(config: TrainConfig) -> Path:
     """Train and return the path of the best checkpoint (by validation loss)."""
     config.validate()
@@ -441,7 +483,8 @@ def train(config: TrainConfig) -> Path:
     )
     azimuths = torch.as_tensor(robot.led_azimuths, dtype=torch.float32, device=device)
     mirror = _mirror_or_none(robot, config.augment, config.loss)
-    start_epoch, best = _maybe_resume(config, run_dir, model, optimizer, generator)
+    ema = _ema_or_none(config, model)
+    start_epoch, best = _maybe_resume(config, run_dir, model, optimizer, generator, ema)
     _save_attempt(run_dir, attempt)
     _write_json(run_dir / "config.json", to_dict(config))
     progress.phase(
@@ -467,9 +510,11 @@ def train(config: TrainConfig) -> Path:
             generator,
             device,
             progress,
+            ema,
         )
         progress.phase("validating", epoch=epoch + 1)
-        stats |= validate(model, val_set, config, azimuths, device) if len(val_set) else {}
+        evaluated = model if ema is None else ema.module  # what is judged and saved
+        stats |= validate(evaluated, val_set, config, azimuths, device) if len(val_set) else {}
         stats |= {
             "epoch": epoch + 1,
             "attempt": attempt,
@@ -500,6 +545,7 @@ def train(config: TrainConfig) -> Path:
             )
             _clear_attempt(run_dir)
             model, optimizer, generator = _fresh(config, attempt, device)
+            ema = _ema_or_none(config, model)
             epoch, best = 0, math.inf
             _save_attempt(run_dir, attempt)
             # The new attempt's own clock: a watcher's ETA comes from its pace, not the lost one's.
@@ -512,7 +558,9 @@ def train(config: TrainConfig) -> Path:
                 train_started=time.time(),
             )
             continue
-        _save(run_dir, model, config, robot, epoch, stats, optimizer, generator, best, improved)
+        _save(
+            run_dir, model, config, robot, epoch, stats, optimizer, generator, best, improved, ema
+        )
     progress.phase("done", epoch=config.optim.epochs)
     return run_dir / "best.safetensors"
 
@@ -584,7 +632,7 @@ def _clear_attempt(run_dir: Path) -> None:
     """A restarted attempt leaves no checkpoint behind: best, last and the epoch files are its."""
     for path in [*run_dir.glob("checkpoints/epoch_*.safetensors"), run_dir / "best.safetensors"]:
         path.unlink(missing_ok=True)
-    for name in ("last.safetensors", "last.optim.pt"):
+    for name in ("last.safetensors", TRAINED_WEIGHTS, "last.optim.pt"):
         (run_dir / name).unlink(missing_ok=True)
 
 
@@ -674,20 +722,38 @@ def _maybe_resume(
     model: LedFCN,
     optimizer: torch.optim.Optimizer,
     generator: torch.Generator,
+    ema: WeightAverage | None = None,
 ) -> tuple[int, float]:
+    """Load the last epoch's state into model, optimizer, generator and the weight average (with
+    averaging on, last.safetensors holds the average and last.train.safetensors the weights the
+    optimizer trains)."""
     last = run_dir / "last.safetensors"
     if not config.resume or not last.exists():
         return 0, math.inf
     ckpt = load_checkpoint(last)
-    try:
-        model.load_state_dict(ckpt.state_dict)
-    except RuntimeError as exc:
-        raise CheckpointError(
-            f"cannot resume: weights do not fit model {config.model.builder}: {exc}", last
-        ) from exc
+    trained = ckpt
+    if ema is not None:
+        path = run_dir / TRAINED_WEIGHTS
+        if not path.exists():
+            raise CheckpointError(
+                f"cannot resume with optim.ema_decay > 0: {TRAINED_WEIGHTS} is missing (the run "
+                "was trained without weight averaging)",
+                path,
+            )
+        trained = load_checkpoint(path)
+    for target, source in ((model, trained), *(((ema.module, ckpt),) if ema else ())):
+        try:
+            target.load_state_dict(source.state_dict)
+        except RuntimeError as exc:
+            raise CheckpointError(
+                f"cannot resume: weights do not fit model {config.model.builder}: {exc}",
+                source.path,
+            ) from exc
     state = load_optimizer(run_dir / "last.optim.pt")
     optimizer.load_state_dict(state["optimizer"])
     generator.set_state(state["generator"])
+    if ema is not None:
+        ema.updates = int(state.get("ema_updates", 0))
     return ckpt.epoch, float(state.get("best", math.inf))
 
 
@@ -702,20 +768,30 @@ def _save(
     generator: torch.Generator,
     best: float,
     improved: bool,
+    ema: WeightAverage | None = None,
 ) -> None:
-    """Every epoch keeps its own checkpoint (for the evolution view), plus last and best."""
+    """Every epoch keeps its own checkpoint (for the evolution view), plus last and best. With
+    weight averaging these hold the average (what was validated); the trained weights go to
+    last.train.safetensors for resuming."""
     cfg = to_dict(config)
+    evaluated = model if ema is None else ema.module
     save_checkpoint(
-        run_dir / "checkpoints" / f"epoch_{epoch:03d}.safetensors", model, cfg, robot, epoch, stats
+        run_dir / "checkpoints" / f"epoch_{epoch:03d}.safetensors",
+        evaluated,
+        cfg,
+        robot,
+        epoch,
+        stats,
     )
-    save_checkpoint(run_dir / "last.safetensors", model, cfg, robot, epoch, stats)
+    save_checkpoint(run_dir / "last.safetensors", evaluated, cfg, robot, epoch, stats)
+    if ema is not None:
+        save_checkpoint(run_dir / TRAINED_WEIGHTS, model, cfg, robot, epoch, stats)
     if improved:
-        save_checkpoint(run_dir / "best.safetensors", model, cfg, robot, epoch, stats)
-    save_optimizer(
-        run_dir / "last.optim.pt",
-        optimizer,
-        {"generator": generator.get_state(), "best": best, "epoch": epoch},
-    )
+        save_checkpoint(run_dir / "best.safetensors", evaluated, cfg, robot, epoch, stats)
+    extra = {"generator": generator.get_state(), "best": best, "epoch": epoch}
+    if ema is not None:
+        extra["ema_updates"] = ema.updates
+    save_optimizer(run_dir / "last.optim.pt", optimizer, extra)
 
 
 def _log_epoch(run_dir: Path, stats: dict[str, Any]) -> None:

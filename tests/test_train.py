@@ -23,6 +23,7 @@ from ledpretext.train import (
     LossConfig,
     OptimConfig,
     TrainConfig,
+    WeightAverage,
     at_chance,
     learning_rate,
     preflight,
@@ -149,6 +150,57 @@ def test_resume_continues_from_the_last_epoch(tiny_recording: Path, tmp_path: Pa
     config.resume = True
     train(config)
     assert [m["epoch"] for m in read_metrics(tmp_path / "run")] == [1, 2]
+
+
+def test_weight_average_warms_up_then_averages() -> None:
+    model = build_model(ModelConfig(builder="cpu_128x72"))
+    ema = WeightAverage(model, decay=0.99)
+    start = {k: v.clone() for k, v in ema.module.state_dict().items()}
+    with torch.no_grad():
+        for param in model.parameters():
+            param.add_(1.0)
+    ema.update(model)  # decay min(0.99, 2 / 11): mostly the new weights
+    name = next(k for k, v in start.items() if v.is_floating_point() and "weight" in k)
+    moved = ema.module.state_dict()[name] - start[name]
+    assert torch.allclose(moved, torch.full_like(moved, 9 / 11), atol=1e-6)
+    ema.updates = 10_000  # late in a schedule: the decay is the configured one
+    before = ema.module.state_dict()[name].clone()
+    with torch.no_grad():
+        for param in model.parameters():
+            param.add_(1.0)
+    ema.update(model)
+    gap = model.state_dict()[name] - before
+    step = ema.module.state_dict()[name] - before
+    assert torch.allclose(step, 0.01 * gap, atol=1e-5)
+    assert not any(p.requires_grad for p in ema.module.parameters())
+
+
+def test_training_with_weight_averaging_saves_the_average_and_resumes(
+    tiny_recording: Path, tmp_path: Path
+) -> None:
+    run_dir = tmp_path / "run"
+    config = tiny_config(tiny_recording, run_dir)
+    config.optim.epochs, config.optim.ema_decay = 1, 0.9
+    train(config)
+    average = load_checkpoint(run_dir / "last.safetensors").state_dict
+    trained = load_checkpoint(run_dir / "last.train.safetensors").state_dict
+    # The saved model is the average, not the optimizer's weights (they differ after one epoch).
+    assert any(
+        not torch.equal(average[k], trained[k]) for k in average if average[k].is_floating_point()
+    )
+    best = load_checkpoint(run_dir / "best.safetensors").state_dict  # epoch 1 is the best so far
+    assert all(torch.equal(best[k], average[k]) for k in average)
+    config.optim.epochs, config.resume = 2, True
+    train(config)
+    assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2]
+    # Resuming a run trained without averaging, with averaging on, is refused by name.
+    plain = tmp_path / "plain"
+    config = tiny_config(tiny_recording, plain)
+    config.optim.epochs = 1
+    train(config)
+    config.optim.epochs, config.optim.ema_decay, config.resume = 2, 0.9, True
+    with pytest.raises(CheckpointError, match="last.train.safetensors"):
+        train(config)
 
 
 def test_a_run_still_at_chance_restarts_from_fresh_weights(
