@@ -193,12 +193,9 @@ def test_training_with_weight_averaging_saves_the_average_and_resumes(
     config.optim.epochs, config.resume = 2, True
     train(config)
     assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2]
-    # Resuming a run trained without averaging, with averaging on, is refused by name.
-    plain = tmp_path / "plain"
-    config = tiny_config(tiny_recording, plain)
-    config.optim.epochs = 1
-    train(config)
-    config.optim.epochs, config.optim.ema_decay, config.resume = 2, 0.9, True
+    # A run without the optimizer's weights (trained without averaging) cannot resume with it.
+    (run_dir / "last.train.safetensors").unlink()
+    config.optim.epochs = 3
     with pytest.raises(CheckpointError, match="last.train.safetensors"):
         train(config)
 
