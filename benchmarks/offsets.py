@@ -6,9 +6,10 @@ and by the side of the robot the camera sees (the true viewing heading).
         [--truth benchmarks/out/table/data/test_10min_seed303_led1s_obst4.truth.parquet]
 
 Reads each run's `eval/test/per_sample.parquet` (written by `ledpretext eval` and the Table I
-benchmark). A constant offset at every distance is a bias of where the model puts P (a part of the
-robot, or a cell beside it), not noise; one that changes with the heading is P tracking a
-different part of the robot from each side. docs/results.md discusses what the runs showed.
+benchmark; `--eval test_flip` reads the test-time flip's). A constant offset at every distance is
+a bias of where the model puts P (a part of the robot, or a cell beside it), not noise; one that
+changes with the heading is P tracking a different part of the robot from each side.
+docs/results.md discusses what the runs showed.
 """
 
 from __future__ import annotations
@@ -62,6 +63,12 @@ def main() -> int:
     parser.add_argument("runs", nargs="+", type=Path, help="run folders (with eval/test/)")
     parser.add_argument("--bins", type=int, default=5, help="distance quantile bins")
     parser.add_argument(
+        "--eval",
+        default="test",
+        help="which evaluation of each run: eval/<EVAL>/per_sample.parquet (test_flip: the "
+        "test-time flip readout)",
+    )
+    parser.add_argument(
         "--truth",
         type=Path,
         default=None,
@@ -72,7 +79,7 @@ def main() -> int:
     args = parser.parse_args()
     truth = pd.read_parquet(args.truth) if args.truth else None
     for run in args.runs:
-        path = run / "eval" / "test" / "per_sample.parquet"
+        path = run / "eval" / args.eval / "per_sample.parquet"
         if not path.is_file():
             print(f"{run}: no {path.relative_to(run)} (evaluate the run first)", file=sys.stderr)
             return 2
