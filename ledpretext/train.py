@@ -427,16 +427,17 @@ class WeightAverage:
 
     The decay warms up, min(decay, (1 + t) / (10 + t)) after t updates, so the average follows
     the weights closely early on (the restart-at-chance test judges it after ~500 steps) and
-    averages over about 1 / (1 - decay) steps late in the schedule. Why: a probe averaging the
-    last 6 of 20 epoch checkpoints of a Pretext run (docs/method.md, "Weight averaging").
+    averages over about 1 / (1 - decay) steps late in the schedule. Tried because averaging the
+    last 6 of 20 epoch checkpoints of a Pretext run helped a probe; in the benchmark it did not
+    help, so the recipe leaves it off (docs/method.md, "Weight averaging").
     """
 
-    def __init__(self, model: LedFCN, decay: float, updates: int = 0) -> None:
+    def __init__(self, model: LedFCN, decay: float) -> None:
         self.module = copy.deepcopy(model)
         for param in self.module.parameters():
             param.requires_grad_(False)
         self.decay = decay
-        self.updates = updates
+        self.updates = 0
 
     @torch.no_grad()
     def update(self, model: LedFCN) -> None:
@@ -731,17 +732,17 @@ def _maybe_resume(
     if not config.resume or not last.exists():
         return 0, math.inf
     ckpt = load_checkpoint(last)
-    trained = ckpt
-    if ema is not None:
-        path = run_dir / TRAINED_WEIGHTS
-        if not path.exists():
-            raise CheckpointError(
-                f"cannot resume with optim.ema_decay > 0: {TRAINED_WEIGHTS} is missing (the run "
-                "was trained without weight averaging)",
-                path,
-            )
-        trained = load_checkpoint(path)
-    for target, source in ((model, trained), *(((ema.module, ckpt),) if ema else ())):
+    # The optimizer's own weights: last.safetensors unless the run was trained with averaging.
+    path = run_dir / TRAINED_WEIGHTS
+    if ema is not None and not path.exists():
+        raise CheckpointError(
+            f"cannot resume with optim.ema_decay > 0: {TRAINED_WEIGHTS} is missing (the run "
+            "was trained without weight averaging)",
+            path,
+        )
+    trained = load_checkpoint(path) if path.exists() else ckpt
+    pairs = [(model, trained)] + ([(ema.module, ckpt)] if ema is not None else [])
+    for target, source in pairs:
         try:
             target.load_state_dict(source.state_dict)
         except RuntimeError as exc:
@@ -786,6 +787,8 @@ def _save(
     save_checkpoint(run_dir / "last.safetensors", evaluated, cfg, robot, epoch, stats)
     if ema is not None:
         save_checkpoint(run_dir / TRAINED_WEIGHTS, model, cfg, robot, epoch, stats)
+    else:  # a run resumed without averaging: last.safetensors is the trained weights again
+        (run_dir / TRAINED_WEIGHTS).unlink(missing_ok=True)
     if improved:
         save_checkpoint(run_dir / "best.safetensors", evaluated, cfg, robot, epoch, stats)
     extra = {"generator": generator.get_state(), "best": best, "epoch": epoch}

@@ -193,9 +193,14 @@ def test_training_with_weight_averaging_saves_the_average_and_resumes(
     config.optim.epochs, config.resume = 2, True
     train(config)
     assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2]
+    # Resumed without averaging, it continues from the optimizer's weights, and from then on
+    # last.safetensors holds them.
+    config.optim.ema_decay, config.optim.epochs = 0.0, 3
+    train(config)
+    assert not (run_dir / "last.train.safetensors").exists()
+    assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2, 3]
     # A run without the optimizer's weights (trained without averaging) cannot resume with it.
-    (run_dir / "last.train.safetensors").unlink()
-    config.optim.epochs = 3
+    config.optim.ema_decay, config.optim.epochs = 0.9, 4
     with pytest.raises(CheckpointError, match="last.train.safetensors"):
         train(config)
 
