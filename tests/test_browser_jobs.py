@@ -192,3 +192,35 @@ def test_evaluate_the_checkpoint_and_see_its_metrics_in_the_comparison_table(pag
     )
     assert page.errors == []  # type: ignore[attr-defined]
     page.screenshot(path=str(ARTIFACTS / "jobs-compare.png"), full_page=True)
+
+
+def test_evaluate_with_the_test_time_flip_from_the_form(page, server) -> None:
+    _, services = server
+    before = {j.id for j in services.jobs.list()}
+    page.click(".tabs button[data-tab='train']")
+    page.wait_for_selector("#tab-train.active")
+    box = "#eval-form .field[data-field='flip_tta'] input[type=checkbox]"
+    assert not page.is_checked(box)  # off by default: the paper's readout
+    page.check(box)
+    page.fill("#eval-form .field[data-field='bootstrap'] input", "200")
+    page.locator("#eval-form").screenshot(path=str(ARTIFACTS / "jobs-eval-form-flip.png"))
+    page.click("#eval-form [data-role='launch']")
+    page.wait_for_selector("#tab-jobs.active")
+    new = [j for j in services.jobs.list() if j.id not in before]
+    assert len(new) == 1 and new[0].kind == "eval"
+    # The detail panel shows the new id at once but the previous job's state until the new
+    # job's record arrives, so the store says when the job has ended; the page follows.
+    job = new[0]
+    for _ in range(JOB_MS // 200):
+        job = services.jobs.get(job.id)
+        if job.state not in ("queued", "running"):
+            break
+        page.wait_for_timeout(200)
+    page.wait_for_function(
+        f"(d => d.dataset.job === '{job.id}' && d.dataset.state === '{job.state}')"
+        "(document.getElementById('job-detail'))"
+    )
+    assert job.state == "succeeded", job.error
+    assert job.outputs["eval"] == f"{RUN}/eval/best-test-flip"
+    assert job.outputs["summary"]["flip_tta"] is True
+    assert page.errors == []  # type: ignore[attr-defined]
