@@ -91,11 +91,11 @@ def eval(config: Annotated[EvalConfig, Flat]) -> None:  # noqa: A001
 
     summary = evaluate(config)
     print(
-        f"{summary['n_visible']} visible frames: median E_uv {summary['E_uv_median']:.1f} px "
+        f"{int(summary['n_visible'])} visible frames: median E_uv {summary['E_uv_median']:.1f} px "
         f"[{summary['E_uv_median_lo']:.1f}, {summary['E_uv_median_hi']:.1f}], "
         f"median E_psi {summary['E_psi_median']:.1f} deg "
         f"[{summary['E_psi_median_lo']:.1f}, {summary['E_psi_median_hi']:.1f}], "
-        f"LED AUC {summary['led_auc']:.3f}"
+        f"LED AUC {summary['led_auc']:.3f}" + (" (test-time flip)" if config.flip_tta else "")
     )
 
 
