@@ -112,6 +112,7 @@ def evaluate(config: EvalConfig) -> dict:
 
     config.validate()
     ckpt = load_checkpoint(config.checkpoint)
+    mirror = flip_permutation(ckpt) if config.flip_tta else None  # before any frame is decoded
     data_cfg = from_dict(DataConfig, ckpt.config.get("data", {}), prefix="data.")
     paths = config.recordings or data_cfg.all_recordings()
     recordings = [Recording.open(p) for p in paths]
@@ -127,7 +128,6 @@ def evaluate(config: EvalConfig) -> dict:
     if not bool(frames.visible.any()):
         names = ", ".join(str(p) for p in paths)
         raise RecordingError(f"no frame with a visible peer in the {config.split} split of {names}")
-    mirror = flip_permutation(ckpt) if config.flip_tta else None
     pred = predict(model, frames, p_norm, device=device, refine=config.refine, flip_mirror=mirror)
     table = per_sample_table(frames, pred, ckpt.robot.led_names)
     summary = summarize(table, n_bootstrap=config.bootstrap)
