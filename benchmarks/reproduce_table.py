@@ -59,7 +59,6 @@ SETTINGS = {
         ub_epochs=2,
         batch=16,
         lr=2e-3,
-        ema_decay=0.0,
     ),
     "cpu": dict(
         train=(15.0, 15.0, 15.0),
@@ -73,7 +72,6 @@ SETTINGS = {
         ub_epochs=5,
         batch=32,
         lr=2e-3,
-        ema_decay=0.0,
     ),
     "full": dict(
         train=(60.0,) * 4,
@@ -84,7 +82,6 @@ SETTINGS = {
         ub_epochs=40,
         batch=32,
         lr=1e-3,
-        ema_decay=0.0,
     ),
 }
 TRAIN_SEEDS = (101, 102, 103, 104)
@@ -216,8 +213,9 @@ def main() -> int:
     parser.add_argument(
         "--ema-decay",
         type=float,
-        default=None,
-        help="weight averaging for both models (OptimConfig.ema_decay; default: the setting's)",
+        default=0.0,
+        help="weight averaging for both models (OptimConfig.ema_decay; 0 = off, the recipe: it "
+        "did not help, docs/method.md)",
     )
     args = parser.parse_args()
     name = "quick" if args.quick else "full" if args.full else "cpu"
@@ -248,7 +246,7 @@ def main() -> int:
                 # A long warm-up only delays the pretext leaving chance; the Upperbound's position
                 # map trained worse with the short one (val E_uv 50 vs 28 px after two epochs).
                 warmup_epochs=0.25 if kind == "pretext" else 1.0,
-                ema_decay=s["ema_decay"] if args.ema_decay is None else args.ema_decay,
+                ema_decay=args.ema_decay,
             ),
             augment=recipe_augment(),
             run_dir=out / "runs" / f"{kind}_r{replica}",
