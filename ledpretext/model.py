@@ -267,6 +267,11 @@ class ModelConfig:
     head_norm: bool = True  # BatchNorm on the head's output maps, as the reference model
     width: float | None = None  # channel multiplier for the body; None = the builder's default
     p_gain: float = 1.0  # gain on the position logit = 1 / softmax temperature of P_n
+    # Input width [px] the frames are resized to; the height keeps the builder's aspect. None =
+    # the builder's own size. The network is fully convolutional, so the same weights run at any
+    # size and a checkpoint can be fine-tuned at another (`init_from`): the receptive field stays
+    # the same in input pixels, so a wider input makes it a smaller share of the image.
+    input_width: int | None = None
 
     def __post_init__(self) -> None:
         if self.builder not in MODELS:
@@ -280,6 +285,10 @@ class ModelConfig:
             raise ConfigError(f"must be positive, got {self.width}", field="width")
         if not self.p_gain > 0:
             raise ConfigError(f"must be positive, got {self.p_gain}", field="p_gain")
+        if self.input_width is not None and self.input_width < 16:
+            raise ConfigError(
+                f"must be at least 16 px, got {self.input_width}", field="input_width"
+            )
 
 
 def build_model(config: ModelConfig, n_leds: int | None = None) -> LedFCN:
@@ -287,7 +296,11 @@ def build_model(config: ModelConfig, n_leds: int | None = None) -> LedFCN:
     kw: dict = {"head_norm": config.head_norm, "p_gain": config.p_gain}
     if config.width is not None:
         kw["width"] = config.width
-    return MODELS[config.builder](config.n_leds if n_leds is None else n_leds, **kw)
+    model = MODELS[config.builder](config.n_leds if n_leds is None else n_leds, **kw)
+    if config.input_width is not None:
+        w, h = model.input_size
+        model.input_size = (config.input_width, round(config.input_width * h / w))
+    return model
 
 
 def count_parameters(model: nn.Module) -> int:

@@ -660,7 +660,8 @@ def check_data(config: TrainConfig, recordings: Sequence[Recording]) -> RobotDes
 
 def check_init(config: TrainConfig, robot: RobotDescription) -> None:
     """The `init_from` checkpoint, if any, is readable and fits: the same network (every model
-    field but the LED count, which the LED check covers) and the recordings' LED layout."""
+    field but the LED count, which the LED check covers, and the input width, at which the same
+    weights run as well) and the recordings' LED layout."""
     if config.init_from is None:
         return
     try:
@@ -672,7 +673,8 @@ def check_init(config: TrainConfig, robot: RobotDescription) -> None:
         ) from exc
     theirs = ckpt.config.get("model", {})
     ours = to_dict(config.model)
-    differ = [k for k in ours if k != "n_leds" and theirs.get(k) != ours[k]]
+    # The LED count is the LED check's; the input size may differ (the same weights run at any).
+    differ = [k for k in ours if k not in ("n_leds", "input_width") and theirs.get(k) != ours[k]]
     if differ:
         detail = ", ".join(
             f"model.{k} is {theirs.get(k)!r} there, {ours[k]!r} here" for k in differ

@@ -96,6 +96,13 @@ def test_recordings_and_checkpoints_are_listed(client: TestClient, site: Site) -
     assert evals[0]["checkpoint"] == site.checkpoint and evals[0]["summary"]["split"] == "all"
 
 
+def test_checkpoint_input_size_follows_its_model_input_width() -> None:
+    from app.routers.recordings import _input_size
+
+    assert _input_size("cpu_128x72", None) == (128, 72)
+    assert _input_size("cpu_128x72", 160) == (160, 90)  # fine-tuned at a wider input
+
+
 def test_unknown_recording_and_checkpoint_are_404_with_a_message(
     client: TestClient, site: Site
 ) -> None:

@@ -118,6 +118,21 @@ def test_build_model_takes_n_leds_from_the_data() -> None:
     assert build_model(ModelConfig(builder="cpu_160x90"), n_leds=6).n_leds == 6
 
 
+def test_input_width_resizes_the_input_and_keeps_the_weights_and_the_field() -> None:
+    base = build_model(ModelConfig(builder="cpu_128x72"))
+    wider = build_model(ModelConfig(builder="cpu_128x72", input_width=160))
+    assert base.input_size == (128, 72) and wider.input_size == (160, 90)  # the builder's aspect
+    wider.load_state_dict(base.state_dict())  # the same weights: fully convolutional
+    assert receptive_field(wider) == receptive_field(base)  # in input px: a smaller share
+    wider.eval()
+    with torch.no_grad():
+        out = wider(torch.rand(1, 3, 90, 160))
+    assert out.p.shape == (1, *reversed(output_shape(wider, 160, 90)))
+    with pytest.raises(ConfigError, match="16 px") as err:
+        ModelConfig(input_width=8)
+    assert err.value.field == "input_width"
+
+
 def test_p_gain_scales_only_the_position_logit() -> None:
     """p_gain = 1 / softmax temperature: same weights, position logit times the gain."""
     torch.manual_seed(0)

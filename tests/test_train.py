@@ -424,6 +424,23 @@ def test_fine_tuning_starts_from_the_checkpoints_weights(
     assert after.config["init_from"] == str(best)
 
 
+def test_fine_tuning_at_another_input_width_reads_frames_at_that_size(
+    trained_run: Path, tiny_recording: Path, tmp_path: Path
+) -> None:
+    config = dataclasses.replace(
+        tiny_config(tiny_recording, tmp_path / "wide"),
+        init_from=trained_run / "best.safetensors",
+        model=ModelConfig(builder="cpu_128x72", input_width=96),
+        optim=OptimConfig(epochs=1, batch_size=16, lr=1e-4, warmup_epochs=0.0),
+    )
+    train(config)
+    ckpt = load_checkpoint(tmp_path / "wide" / "best.safetensors")
+    model, _ = load_model(ckpt)
+    assert model.input_size == (96, 54)  # evaluation and the dashboard decode at this size
+    summary = evaluate(EvalConfig(checkpoint=ckpt.path, progress=False, bootstrap=10))
+    assert summary["n_visible"] > 0
+
+
 def test_fine_tuning_refuses_a_checkpoint_that_does_not_fit(
     trained_run: Path, tiny_recording: Path, tmp_path: Path
 ) -> None:
@@ -436,6 +453,14 @@ def test_fine_tuning_refuses_a_checkpoint_that_does_not_fit(
     with pytest.raises(ConfigError, match="model.builder is 'cpu_160x90' there") as err:
         preflight(dataclasses.replace(base, init_from=other))
     assert err.value.field == "init_from"
+    # Another input width is the same network: fine-tuning at a larger input is allowed.
+    preflight(
+        dataclasses.replace(
+            base,
+            init_from=trained_run / "last.safetensors",
+            model=ModelConfig(builder="cpu_128x72", input_width=160),
+        )
+    )
     # Another LED layout.
     robot = robomaster_s1("RM1")
     two = save_checkpoint(

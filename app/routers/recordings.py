@@ -106,13 +106,15 @@ def timeline(
     return TimelineResponse(**data)
 
 
-_arch_cache: dict[str, tuple[int, int]] = {}
+_arch_cache: dict[tuple[str, int | None], tuple[int, int]] = {}
 
 
-def _input_size(builder: str) -> tuple[int, int]:
-    if builder not in _arch_cache:
-        _arch_cache[builder] = tuple(build_model(ModelConfig(builder=builder)).input_size)
-    return _arch_cache[builder]
+def _input_size(builder: str, input_width: int | None) -> tuple[int, int]:
+    key = (builder, input_width)
+    if key not in _arch_cache:
+        config = ModelConfig(builder=builder, input_width=input_width)
+        _arch_cache[key] = tuple(build_model(config).input_size)
+    return _arch_cache[key]
 
 
 @router.get("/checkpoints", response_model=list[CheckpointSummary])
@@ -129,7 +131,8 @@ def list_checkpoints(services: ServicesDep) -> list[CheckpointSummary]:
             ckpt = catalog.checkpoint(checkpoint_id)
             model = ckpt.config.get("model", {})
             builder = str(model.get("builder", "?"))
-            size = _input_size(builder)
+            width = model.get("input_width")
+            size = _input_size(builder, None if width is None else int(width))
         except (LedpretextError, KeyError, ValueError, TypeError):
             continue
         parts = checkpoint_id.split("/")
