@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import hashlib
 import json
 import multiprocessing as mp
 import os
@@ -36,6 +37,7 @@ from ledpretext.evaluate import (
     table_one,
     write_results,
 )
+from ledpretext.model import build_model
 from ledpretext.recording import Recording
 from ledpretext.synth import SynthConfig, generate
 from ledpretext.train import (
@@ -59,6 +61,7 @@ SETTINGS = {
         ub_epochs=2,
         batch=16,
         lr=2e-3,
+        wide=dict(input_width=160, epochs=1, ub_epochs=1),
     ),
     "cpu": dict(
         train=(15.0, 15.0, 15.0),
@@ -72,6 +75,10 @@ SETTINGS = {
         ub_epochs=5,
         batch=32,
         lr=2e-3,
+        # Then the same network fine-tuned at a 1.25x wider input (160x90; its field is then
+        # 0.23 of the width): the Pretext's test E_uv 35.5, 36.1, 40.1 -> 31.8, 32.0, 36.3 px,
+        # where 4 more epochs at 128x72 gave 36.6 for seed 1 (docs/method.md, "Input size").
+        wide=dict(input_width=160, epochs=4, ub_epochs=2),
     ),
     "full": dict(
         train=(60.0,) * 4,
@@ -82,6 +89,7 @@ SETTINGS = {
         ub_epochs=40,
         batch=32,
         lr=1e-3,
+        wide=None,  # already at the paper's resolution
     ),
 }
 TRAIN_SEEDS = (101, 102, 103, 104)
@@ -145,10 +153,21 @@ def same_config(saved: dict, new: dict, default: dict) -> bool:
     return True
 
 
+def start_digest(config: TrainConfig) -> str:
+    """What a run started from: the digest of its `init_from` checkpoint ("" for fresh weights).
+    The path alone does not say it: a retrained first stage rewrites the same file."""
+    if config.init_from is None:
+        return ""
+    return hashlib.sha256(Path(config.init_from).read_bytes()).hexdigest()
+
+
 def reusable(config: TrainConfig) -> bool:
-    """A finished run of this very config: the benchmark reuses it instead of training again."""
+    """A finished run of this very config (and start checkpoint): the benchmark reuses it."""
     run_dir = Path(config.run_dir)
     if not (run_dir / "done").exists() or not (run_dir / "config.json").exists():
+        return False
+    done = (run_dir / "done").read_text().splitlines()
+    if config.init_from is not None and done[1:2] != [start_digest(config)]:
         return False
     saved = json.loads((run_dir / "config.json").read_text())
     as_json = json.loads(json.dumps(to_dict(config)))
@@ -156,24 +175,52 @@ def reusable(config: TrainConfig) -> bool:
     return same_config(saved, as_json, default)
 
 
-def _train_and_evaluate(config: TrainConfig) -> dict:
-    """One replica in its own process with one thread: two run side by side on two cores."""
-    run_dir = Path(config.run_dir)
-    best = run_dir / "best.safetensors"
-    t0 = time.perf_counter()
-    if not reusable(config):
-        shutil.rmtree(run_dir, ignore_errors=True)  # another config's checkpoints and metrics
-        best = train(config)
-        (run_dir / "done").write_text(best.name)
+def wide_stage(config: TrainConfig, wide: dict) -> TrainConfig:
+    """The fine-tuning that follows `config`: the same network at `wide["input_width"]`, from
+    its best checkpoint, at a quarter of its learning rate (docs/method.md, "Input size")."""
+    epochs = wide["epochs"] if config.loss.kind == "pretext" else wide["ub_epochs"]
+    return dataclasses.replace(
+        config,
+        model=dataclasses.replace(config.model, input_width=wide["input_width"]),
+        optim=dataclasses.replace(
+            config.optim, epochs=epochs, lr=config.optim.lr / 4, warmup_epochs=0.5
+        ),
+        init_from=Path(config.run_dir) / "best.safetensors",
+        run_dir=Path(f"{config.run_dir}_w{wide['input_width']}"),
+    )
+
+
+def _evaluate_both(best: Path) -> dict:
     summary = evaluate(EvalConfig(checkpoint=best, split="test", progress=False))
-    summary["train_seconds"] = time.perf_counter() - t0
     # Also with the test-time flip (our readout, beside the paper's; docs/method.md).
     flip = evaluate(EvalConfig(checkpoint=best, split="test", flip_tta=True, progress=False))
     summary["flip"] = {k: flip[k] for k in ("E_uv_median", "E_psi_median")}
     return summary
 
 
+def _train_and_evaluate(stages: list[TrainConfig]) -> list[dict]:
+    """One replica's stages in order, in its own process with one thread (two run side by side
+    on two cores); each stage's summary on the test split, both readouts."""
+    summaries = []
+    for config in stages:
+        run_dir = Path(config.run_dir)
+        best = run_dir / "best.safetensors"
+        t0 = time.perf_counter()
+        if not reusable(config):
+            shutil.rmtree(run_dir, ignore_errors=True)  # another config's checkpoints and metrics
+            best = train(config)
+            (run_dir / "done").write_text(f"{best.name}\n{start_digest(config)}")
+        summary = _evaluate_both(best)
+        summary["train_seconds"] = time.perf_counter() - t0
+        summaries.append(summary)
+    return summaries
+
+
 FLIP = " (flip TTA)"
+
+
+def input_size(config: TrainConfig) -> tuple[int, int]:
+    return tuple(build_model(config.model).input_size)  # type: ignore[return-value]
 
 
 def ratio_lines(table: pd.DataFrame) -> list[str]:
@@ -197,6 +244,15 @@ def ratio_lines(table: pd.DataFrame) -> list[str]:
     return lines
 
 
+def wide_note(wide: dict | None) -> str:
+    if not wide:
+        return ""
+    return (
+        f", then {wide['epochs']} (Upperbound {wide['ub_epochs']}) at input width "
+        f"{wide['input_width']}"
+    )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -210,6 +266,12 @@ def main() -> int:
     parser.add_argument("--epochs", type=int, default=None, help="override the setting's epochs")
     parser.add_argument("--builder", default=None, help="override the setting's network")
     parser.add_argument("--workers", type=int, default=0, help="parallel runs (default: 2 on CPU)")
+    parser.add_argument(
+        "--no-wide",
+        action="store_true",
+        help="skip the fine-tuning at the wider input that follows each run (the table of the "
+        "first stage alone)",
+    )
     parser.add_argument(
         "--ema-decay",
         type=float,
@@ -258,19 +320,23 @@ def main() -> int:
         for kind in args.models.split(",")
         for replica in range(args.replicas)
     ]
+    wide = None if args.no_wide else s["wide"]
+    chains = [[c] + ([wide_stage(c, wide)] if wide else []) for c in configs]
     groups: dict[str, list[pd.DataFrame]] = {}
-    for config, summary in zip(configs, pool.map(_train_and_evaluate, configs), strict=True):
-        kind = config.loss.kind
-        flip = summary["flip"]
-        print(
-            f"{kind} seed {config.seed}: E_uv {summary['E_uv_median']:.1f} px, "
-            f"E_psi {summary['E_psi_median']:.1f} deg ({summary['train_seconds'] / 60:.1f} min); "
-            f"flip TTA {flip['E_uv_median']:.1f} px, {flip['E_psi_median']:.1f} deg",
-            flush=True,
-        )
+    for chain, summaries in zip(chains, pool.map(_train_and_evaluate, chains), strict=True):
+        for config, summary in zip(chain, summaries, strict=True):
+            flip = summary["flip"]
+            print(
+                f"{config.loss.kind} seed {config.seed}, {'x'.join(map(str, input_size(config)))}: "
+                f"E_uv {summary['E_uv_median']:.1f} px, E_psi {summary['E_psi_median']:.1f} deg "
+                f"({summary['train_seconds'] / 60:.1f} min); "
+                f"flip TTA {flip['E_uv_median']:.1f} px, {flip['E_psi_median']:.1f} deg",
+                flush=True,
+            )
+        final = chain[-1]  # the table reads each replica's last stage
         for folder, suffix in (("test", ""), ("test_flip", FLIP)):
-            table = pd.read_parquet(Path(config.run_dir) / "eval" / folder / "per_sample.parquet")
-            groups.setdefault(kind.capitalize() + suffix, []).append(table)
+            table = pd.read_parquet(Path(final.run_dir) / "eval" / folder / "per_sample.parquet")
+            groups.setdefault(final.loss.kind.capitalize() + suffix, []).append(table)
     pool.shutdown()
     # Dummy Mean: the training split's mean u, v and circular-mean psi.
     recordings = [Recording.open(p) for p in data.all_recordings()]
@@ -292,13 +358,13 @@ def main() -> int:
     elapsed = time.perf_counter() - started
     print(
         f"\nTable I ({name}, {args.builder or s['builder']}, {args.replicas} replicas, {epochs} epochs (Upperbound "
-        f"{args.epochs or s['ub_epochs']}), {elapsed / 60:.1f} min, "
+        f"{args.epochs or s['ub_epochs']}){wide_note(wide)}, {elapsed / 60:.1f} min, "
         f"torch threads {torch.get_num_threads()}):\n"
     )
     print(markdown)
     print("\n".join(ratios))
     (out / "run.json").write_text(
-        json.dumps({"setting": name, "seconds": elapsed, "epochs": epochs})
+        json.dumps({"setting": name, "seconds": elapsed, "epochs": epochs, "wide": wide})
     )
     return 0
 
