@@ -15,7 +15,8 @@ leaving their findings out of training help?
 (b) trains Pretext models on the faulty recording with the project's recipe (`TrainConfig`
     defaults); with --folds 2 two models on alternating time blocks of its training split, so every
     row is predicted by a model that did not train on it (confident learning's cross-fitting);
-    `--checkpoint` uses given models instead (a Table I Pretext, trained on other rooms)
+    `--checkpoint` uses given models instead (a Table I Pretext, trained on other rooms);
+    `--fold-init CKPT` makes the fold models fine-tunings of CKPT (measured: no better)
 (c) runs every audit and prints: recall and precision of the flipped labels on visible, facing LEDs,
     the clock offset against the injected one, the mocap dropouts found, and the findings on the
     clean twin (same predictions, since the frames are the same: every finding there is false)
@@ -310,15 +311,25 @@ def clean_findings(found: list, truth: pd.DataFrame) -> dict:
 
 
 def audit_models(
-    faulty: Path, base: TrainConfig, setting: dict, seed: int, folds: int, out: Path
+    faulty: Path,
+    base: TrainConfig,
+    setting: dict,
+    seed: int,
+    folds: int,
+    out: Path,
+    init_from: Path | None = None,
+    epochs: int = 5,
 ) -> list[Path]:
-    """(b) The models whose predictions the audit uses: one, or one per fold of the time blocks."""
-    if folds == 1:
+    """(b) The models whose predictions the audit uses: one, or one per fold of the time blocks;
+    with `init_from`, fine-tunings of that model (one per fold) instead of training from scratch."""
+    if folds == 1 and init_from is None:
         return [trained(base)]
     with Recording.open(faulty) as rec:
-        lists = fold_exclusions(rec, base.data, folds, out)
+        lists = fold_exclusions(rec, base.data, folds, out) if folds > 1 else [None]
+    prefix = "fold_ft" if init_from is not None else "fold"
     return [
-        trained(recipe(faulty, out / f"fold{k}", setting, seed, lists[k])) for k in range(folds)
+        trained(recipe(faulty, out / f"{prefix}{k}", setting, seed, lists[k], init_from, epochs))
+        for k in range(folds)
     ]
 
 
@@ -411,7 +422,15 @@ def main() -> int:
         help="(d) fine-tunes this checkpoint instead of training from scratch",
     )
     parser.add_argument(
-        "--finetune-epochs", type=int, default=5, help="epochs of each (d) fine-tuning"
+        "--fold-init",
+        type=Path,
+        default=None,
+        help="(b) the fold models are fine-tunings of this checkpoint (a model of other rooms "
+        "adapted to the audited one; each fold's rows still predicted by a model that did not "
+        "train on them)",
+    )
+    parser.add_argument(
+        "--finetune-epochs", type=int, default=5, help="epochs of each fine-tuning, (b) and (d)"
     )
     parser.add_argument("--replicas", type=int, default=1, help="(d) seeds with and without")
     parser.add_argument(
@@ -444,11 +463,12 @@ def main() -> int:
         checkpoints, notes = [], [f"oracle predictions (LED logit noise {args.oracle:g})"]
         predictions = oracle_predictions(truth, LED_NAMES, args.oracle, args.seed)
     else:
-        checkpoints = (
-            list(args.checkpoint)
-            if args.checkpoint
-            else audit_models(faulty, base, setting, args.seed, args.folds, out / "runs")
-        )
+        checkpoints = list(args.checkpoint or ())
+        if not checkpoints:
+            runs, start = out / "runs", args.fold_init
+            checkpoints = audit_models(
+                faulty, base, setting, args.seed, args.folds, runs, start, args.finetune_epochs
+            )
         print(f"(b) {len(checkpoints)} model(s), {time.perf_counter() - started:.0f} s", flush=True)
         with Recording.open(faulty) as rec:
             predictions, notes = predict_rows(rec, checkpoints, device=device)
@@ -489,7 +509,8 @@ def main() -> int:
     if args.oracle == 0 and not args.no_retrain and args.init_from is not None:
         errors = finetuned_errors(args, faulty, clean, exclude, setting, out / "runs", device)
     elif args.oracle == 0 and not args.no_retrain:
-        without = checkpoints[0] if args.folds == 1 and not args.checkpoint else trained(base)
+        own = args.folds == 1 and not args.checkpoint and args.fold_init is None
+        without = checkpoints[0] if own else trained(base)
         with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
         errors = {
             "without": split_errors(without, clean, base.data.split, device),
