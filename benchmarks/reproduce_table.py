@@ -211,7 +211,8 @@ def _train_and_evaluate(stages: list[TrainConfig]) -> list[dict]:
             best = train(config)
             (run_dir / "done").write_text(f"{best.name}\n{start_digest(config)}")
         summary = _evaluate_both(best)
-        summary["train_seconds"] = time.perf_counter() - t0
+        # Training (unless reused) and evaluation.
+        summary["stage_seconds"] = time.perf_counter() - t0
         summaries.append(summary)
     return summaries
 
@@ -321,6 +322,8 @@ def main() -> int:
         for replica in range(args.replicas)
     ]
     wide = None if args.no_wide else s["wide"]
+    if wide and input_size(configs[0])[0] >= wide["input_width"]:
+        wide = None  # a --builder at least that wide already: no second stage to widen it
     chains = [[c] + ([wide_stage(c, wide)] if wide else []) for c in configs]
     groups: dict[str, list[pd.DataFrame]] = {}
     for chain, summaries in zip(chains, pool.map(_train_and_evaluate, chains), strict=True):
@@ -329,7 +332,7 @@ def main() -> int:
             print(
                 f"{config.loss.kind} seed {config.seed}, {'x'.join(map(str, input_size(config)))}: "
                 f"E_uv {summary['E_uv_median']:.1f} px, E_psi {summary['E_psi_median']:.1f} deg "
-                f"({summary['train_seconds'] / 60:.1f} min); "
+                f"({summary['stage_seconds'] / 60:.1f} min); "
                 f"flip TTA {flip['E_uv_median']:.1f} px, {flip['E_psi_median']:.1f} deg",
                 flush=True,
             )
