@@ -109,6 +109,19 @@ def test_the_train_form_refuses_a_bad_value_next_to_its_field(page, server) -> N
     assert services.jobs.list() == []  # refused before a job existed
     page.locator("#train-form .field[data-field='optim.epochs']").scroll_into_view_if_needed()
     page.screenshot(path=str(ARTIFACTS / "jobs-train-form.png"))
+    # A network field is refused the same way; left empty it is the builder's own input size.
+    page.fill(field("optim.epochs"), "2")
+    page.fill(field("model.input_width"), "8")
+    page.click("#train-form [data-role='launch']")
+    page.wait_for_function(
+        "document.getElementById('train-form').dataset.errorField === 'model.input_width'"
+    )
+    error = page.inner_text("#train-form .field[data-field='model.input_width'] .field-error")
+    assert "at least 16 px, got 8" in error
+    assert services.jobs.list() == []
+    page.locator("#train-form .field[data-field='model.input_width']").scroll_into_view_if_needed()
+    page.screenshot(path=str(ARTIFACTS / "jobs-train-form-input-width.png"))
+    page.fill(field("model.input_width"), "")
 
 
 def test_a_one_epoch_job_runs_to_100_percent_and_its_checkpoint_appears(page, server) -> None:
