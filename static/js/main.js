@@ -61,7 +61,10 @@ function fillCheckpoints() {
     group.label = `run ${run}`;
     for (const c of items) {
       const extra = c.evals.length ? " · evaluated" : "";
-      group.append(option(c.id, `${c.name} · epoch ${c.epoch} · ${c.builder}${extra}`));
+      // The input it runs at, unless the builder's name says it (model.input_width may change it).
+      const size = `${c.input_size[0]}x${c.input_size[1]}`;
+      const arch = c.builder.endsWith(size) ? c.builder : `${c.builder} at ${size}`;
+      group.append(option(c.id, `${c.name} · epoch ${c.epoch} · ${arch}${extra}`));
     }
     checkpointSelect.append(group);
   }
