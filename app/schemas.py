@@ -67,6 +67,9 @@ class CheckpointSummary(BaseModel):
     epoch: int
     builder: str
     input_size: tuple[int, int]
+    input_width: int | None = Field(
+        default=None, description="model.input_width when set: the builder runs at another size"
+    )
     loss: str
     led_names: list[str]
     metrics: dict[str, float | None]

@@ -115,7 +115,8 @@ class LedFCN(nn.Module):
             raise ConfigError(f"must be positive, got {p_gain}", field="p_gain")
         self.n_leds = n_leds
         self.p_gain = float(p_gain)
-        self.input_size = input_size  # nominal (W, H) the builder designed the field for
+        # (W, H) the frames are resized to: the builder's, or ModelConfig.input_width's.
+        self.input_size = input_size
         blocks: list[nn.Module] = []
         channels = in_channels
         for spec in layers:

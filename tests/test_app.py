@@ -90,6 +90,7 @@ def test_recordings_and_checkpoints_are_listed(client: TestClient, site: Site) -
     assert {site.checkpoint, site.mismatch, "tiny/last.safetensors"} <= set(ckpts)
     assert ckpts[site.checkpoint]["evals"] == [site.eval]
     assert ckpts[site.checkpoint]["input_size"] == [160, 90]
+    assert ckpts[site.checkpoint]["input_width"] is None  # the builder's own size
     assert ckpts[site.mismatch]["led_names"] == ["bf", "bb"]
     evals = client.get("/api/evals").json()
     assert evals[0]["id"] == site.eval and evals[0]["recordings"] == [site.recording]

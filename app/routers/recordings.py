@@ -131,8 +131,8 @@ def list_checkpoints(services: ServicesDep) -> list[CheckpointSummary]:
             ckpt = catalog.checkpoint(checkpoint_id)
             model = ckpt.config.get("model", {})
             builder = str(model.get("builder", "?"))
-            width = model.get("input_width")
-            size = _input_size(builder, None if width is None else int(width))
+            width = None if model.get("input_width") is None else int(model["input_width"])
+            size = _input_size(builder, width)
         except (LedpretextError, KeyError, ValueError, TypeError):
             continue
         parts = checkpoint_id.split("/")
@@ -144,6 +144,7 @@ def list_checkpoints(services: ServicesDep) -> list[CheckpointSummary]:
                 epoch=ckpt.epoch,
                 builder=builder,
                 input_size=size,
+                input_width=width,
                 loss=str(ckpt.config.get("loss", {}).get("kind", "?")),
                 led_names=list(ckpt.robot.led_names),
                 metrics=clean_metrics(ckpt.metrics),

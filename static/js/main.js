@@ -61,9 +61,9 @@ function fillCheckpoints() {
     group.label = `run ${run}`;
     for (const c of items) {
       const extra = c.evals.length ? " · evaluated" : "";
-      // The input it runs at, unless the builder's name says it (model.input_width may change it).
+      // A checkpoint whose model.input_width resizes its builder's input says at what size.
       const size = `${c.input_size[0]}x${c.input_size[1]}`;
-      const arch = c.builder.endsWith(size) ? c.builder : `${c.builder} at ${size}`;
+      const arch = c.input_width == null ? c.builder : `${c.builder} at ${size}`;
       group.append(option(c.id, `${c.name} · epoch ${c.epoch} · ${arch}${extra}`));
     }
     checkpointSelect.append(group);
