@@ -61,7 +61,7 @@ SETTINGS = {
         ub_epochs=2,
         batch=16,
         lr=2e-3,
-        wide=dict(input_width=160, epochs=1, ub_epochs=1),
+        wide=dict(input_width=160, epochs=1, ub_epochs=1, clamp="shifted"),
     ),
     "cpu": dict(
         train=(15.0, 15.0, 15.0),
@@ -78,7 +78,9 @@ SETTINGS = {
         # Then the same network fine-tuned at a 1.25x wider input (160x90; its field is then
         # 0.23 of the width): the Pretext's test E_uv 35.5, 36.1, 40.1 -> 31.8, 32.0, 36.3 px,
         # where 4 more epochs at 128x72 gave 36.6 for seed 1 (docs/method.md, "Input size").
-        wide=dict(input_width=160, epochs=4, ub_epochs=2),
+        # The Pretext's W is clamped (1 + cos) / 2 there: relu turns Psi onto the best-read LED
+        # (a lit one); seeds 0, 1: 29.5, 28.2 -> 25.5, 22.9 deg (docs/method.md, "The clamp of W").
+        wide=dict(input_width=160, epochs=4, ub_epochs=2, clamp="shifted"),
     ),
     "full": dict(
         train=(60.0,) * 4,
@@ -178,15 +180,20 @@ def reusable(config: TrainConfig) -> bool:
 def wide_stage(config: TrainConfig, wide: dict) -> TrainConfig:
     """The fine-tuning that follows `config`: the same network at `wide["input_width"]`, from
     its best checkpoint, at a quarter of its learning rate (docs/method.md, "Input size")."""
-    epochs = wide["epochs"] if config.loss.kind == "pretext" else wide["ub_epochs"]
+    pretext = config.loss.kind == "pretext"
+    epochs = wide["epochs"] if pretext else wide["ub_epochs"]
+    # The Pretext may switch its W clamp here (wide["clamp"]; the Upperbound's loss has no W).
+    clamp = wide.get("clamp", config.loss.clamp) if pretext else config.loss.clamp
+    suffix = f"_w{wide['input_width']}" + ("" if clamp == config.loss.clamp else f"_{clamp}")
     return dataclasses.replace(
         config,
         model=dataclasses.replace(config.model, input_width=wide["input_width"]),
+        loss=dataclasses.replace(config.loss, clamp=clamp),
         optim=dataclasses.replace(
             config.optim, epochs=epochs, lr=config.optim.lr / 4, warmup_epochs=0.5
         ),
         init_from=Path(config.run_dir) / "best.safetensors",
-        run_dir=Path(f"{config.run_dir}_w{wide['input_width']}"),
+        run_dir=Path(f"{config.run_dir}{suffix}"),
     )
 
 
@@ -250,7 +257,7 @@ def wide_note(wide: dict | None) -> str:
         return ""
     return (
         f", then {wide['epochs']} (Upperbound {wide['ub_epochs']}) at input width "
-        f"{wide['input_width']}"
+        f"{wide['input_width']}" + (f", Pretext clamp {wide['clamp']}" if "clamp" in wide else "")
     )
 
 
@@ -272,6 +279,13 @@ def main() -> int:
         action="store_true",
         help="skip the fine-tuning at the wider input that follows each run (the table of the "
         "first stage alone)",
+    )
+    parser.add_argument(
+        "--wide-clamp",
+        choices=["relu", "shifted"],
+        default=None,
+        help="the Pretext's W clamp in the wider stage (default: the setting's; "
+        'docs/method.md, "The clamp of W")',
     )
     parser.add_argument(
         "--ema-decay",
@@ -322,6 +336,8 @@ def main() -> int:
         for replica in range(args.replicas)
     ]
     wide = None if args.no_wide else s["wide"]
+    if wide and args.wide_clamp:
+        wide = {**wide, "clamp": args.wide_clamp}
     if wide and input_size(configs[0])[0] >= wide["input_width"]:
         wide = None  # a --builder at least that wide already: no second stage to widen it
     chains = [[c] + ([wide_stage(c, wide)] if wide else []) for c in configs]

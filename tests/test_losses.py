@@ -10,6 +10,7 @@ import torch
 import torch.nn.functional as F
 
 from ledpretext.losses import (
+    Clamp,
     flip_consistency,
     led_weights,
     position_target,
@@ -79,6 +80,47 @@ def test_led_weights_sum_to_one_even_when_degenerate(clamp: str) -> None:
         W = led_weights(sin, cos, az, clamp)  # type: ignore[arg-type]
         assert torch.allclose(W.sum(dim=1), torch.ones(1, 1, 2), atol=1e-6)
         assert torch.isfinite(W).all()
+
+
+def _best_heading(clamp: Clamp, led_logit: torch.Tensor, labels: torch.Tensor) -> float:
+    """The heading [deg] that minimizes the pretext loss of one cell with these LED logits."""
+    psis = torch.deg2rad(torch.arange(-180.0, 180.0, 0.5))
+    k = psis.numel()
+    out = ModelOutput(
+        p_logit=torch.zeros(k, 1, 1),  # one cell: P_n = 1 there
+        p=torch.full((k, 1, 1), 0.5),
+        sin=torch.sin(psis)[:, None, None] * 0.8,
+        cos=torch.cos(psis)[:, None, None] * 0.8,
+        led_logit=led_logit.reshape(1, -1, 1, 1).expand(k, -1, 1, 1),
+        led=torch.sigmoid(led_logit).reshape(1, -1, 1, 1).expand(k, -1, 1, 1),
+    )
+    losses = [
+        pretext_loss(
+            out.select(slice(i, i + 1)), labels, torch.ones_like(labels).bool(), AZ, clamp=clamp
+        )[0]
+        for i in range(k)
+    ]
+    return math.degrees(psis[int(torch.stack(losses).argmin())].item())
+
+
+def test_relu_clamp_turns_heading_to_the_best_read_led_shifted_to_their_mean() -> None:
+    # Camera front-left: bf (0 deg) and tl (90 deg) face it, bb and tr cannot be read (logit 0).
+    # bf is lit and read confidently, tl is dark and read less so: BCE 0.05 against 0.3.
+    labels = torch.tensor([[1.0, 0.0, 0.0, 1.0]])  # bf, bb, tl, tr
+    led_logit = torch.tensor(
+        [math.log(1 / math.expm1(0.05)), 0.0, -math.log(1 / math.expm1(0.3)), 0.0]
+    )
+    bce = F.binary_cross_entropy_with_logits(led_logit, labels[0], reduction="none")
+    assert torch.allclose(bce, torch.tensor([0.05, math.log(2), 0.3, math.log(2)]), atol=1e-5)
+    # relu: between two LEDs the loss is monotone in the heading (its derivative is
+    # (BCE_tl - BCE_bf) / (cos + sin)^2), so it is lowest on the better-read LED: 0 deg, not 45.
+    assert _best_heading("relu", led_logit, labels) == pytest.approx(0.0, abs=0.5)
+    # shifted: the loss is linear in (cos, sin), lowest at the mean of the LED directions
+    # weighted by how much better than chance each is read (ln 2 - BCE): 31.4 deg here.
+    gain = math.log(2) - bce
+    expected = math.degrees(math.atan2(gain[2] - gain[3], gain[0] - gain[1]))
+    assert expected == pytest.approx(31.4, abs=0.1)
+    assert _best_heading("shifted", led_logit, labels) == pytest.approx(expected, abs=0.5)
 
 
 def test_pretext_loss_with_p_on_one_cell() -> None:

@@ -1,0 +1,63 @@
+"""The Table I benchmark's second stage: what each run is fine-tuned with (no training here)."""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from ledpretext.train import OptimConfig, TrainConfig, recipe_loss
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location(
+        "reproduce_table", ROOT / "benchmarks" / "reproduce_table.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses and spawn workers look modules up by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def first_stage(kind: str, run_dir: Path) -> TrainConfig:
+    return TrainConfig(
+        loss=dataclasses.replace(recipe_loss(), kind=kind),  # type: ignore[arg-type]
+        optim=OptimConfig(epochs=20, lr=2e-3),
+        run_dir=run_dir,
+    )
+
+
+def test_wide_stage_switches_the_pretext_clamp_only(bench, tmp_path: Path) -> None:
+    wide = bench.SETTINGS["cpu"]["wide"]
+    assert wide["clamp"] == "shifted"  # the recipe (docs/method.md, "The clamp of W")
+
+    pretext = bench.wide_stage(first_stage("pretext", tmp_path / "pretext_r0"), wide)
+    assert pretext.loss.clamp == "shifted"
+    assert pretext.model.input_width == 160
+    assert pretext.optim.epochs == wide["epochs"] and pretext.optim.lr == pytest.approx(5e-4)
+    assert pretext.init_from == tmp_path / "pretext_r0" / "best.safetensors"
+    # Another clamp is another run: it must not reuse (or overwrite) the relu stage's folder.
+    assert pretext.run_dir == tmp_path / "pretext_r0_w160_shifted"
+    relu = bench.wide_stage(
+        first_stage("pretext", tmp_path / "pretext_r0"), wide | {"clamp": "relu"}
+    )
+    assert relu.loss.clamp == "relu" and relu.run_dir == tmp_path / "pretext_r0_w160"
+
+    # The Upperbound's loss has no W: its stage is the same whatever the clamp.
+    ub = bench.wide_stage(first_stage("upperbound", tmp_path / "upperbound_r0"), wide)
+    assert ub.loss.clamp == recipe_loss().clamp
+    assert ub.optim.epochs == wide["ub_epochs"]
+    assert ub.run_dir == tmp_path / "upperbound_r0_w160"
+    assert (
+        bench.wide_stage(
+            first_stage("upperbound", tmp_path / "upperbound_r0"), wide | {"clamp": "relu"}
+        )
+        == ub
+    )
