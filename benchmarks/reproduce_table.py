@@ -22,6 +22,7 @@ import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import get_args
 
 import pandas as pd
 import torch
@@ -37,6 +38,7 @@ from ledpretext.evaluate import (
     table_one,
     write_results,
 )
+from ledpretext.losses import Clamp
 from ledpretext.model import build_model
 from ledpretext.recording import Recording
 from ledpretext.synth import SynthConfig, generate
@@ -79,7 +81,8 @@ SETTINGS = {
         # 0.23 of the width): the Pretext's test E_uv 35.5, 36.1, 40.1 -> 31.8, 32.0, 36.3 px,
         # where 4 more epochs at 128x72 gave 36.6 for seed 1 (docs/method.md, "Input size").
         # The Pretext's W is clamped (1 + cos) / 2 there: relu turns Psi onto the best-read LED
-        # (a lit one); seeds 0, 1: 29.5, 28.2 -> 25.5, 22.9 deg (docs/method.md, "The clamp of W").
+        # (a lit one); seeds 0-2: 29.5, 28.2, 35.0 -> 25.5, 22.9, 30.4 deg (docs/method.md,
+        # "The clamp of W").
         wide=dict(input_width=160, epochs=4, ub_epochs=2, clamp="shifted"),
     ),
     "full": dict(
@@ -179,7 +182,8 @@ def reusable(config: TrainConfig) -> bool:
 
 def wide_stage(config: TrainConfig, wide: dict) -> TrainConfig:
     """The fine-tuning that follows `config`: the same network at `wide["input_width"]`, from
-    its best checkpoint, at a quarter of its learning rate (docs/method.md, "Input size")."""
+    its best checkpoint, at a quarter of its learning rate (docs/method.md, "Input size"), the
+    Pretext with `wide["clamp"]` if given (its own folder when that differs from the first's)."""
     pretext = config.loss.kind == "pretext"
     epochs = wide["epochs"] if pretext else wide["ub_epochs"]
     # The Pretext may switch its W clamp here (wide["clamp"]; the Upperbound's loss has no W).
@@ -282,7 +286,7 @@ def main() -> int:
     )
     parser.add_argument(
         "--wide-clamp",
-        choices=["relu", "shifted"],
+        choices=get_args(Clamp),
         default=None,
         help="the Pretext's W clamp in the wider stage (default: the setting's; "
         'docs/method.md, "The clamp of W")',
