@@ -17,7 +17,8 @@ leaving their findings out of training help?
     row is predicted by a model that did not train on it (confident learning's cross-fitting);
     `--checkpoint` uses given models instead (a Table I Pretext, trained on other rooms);
     `--fold-init CKPT` makes the fold models fine-tunings of CKPT (measured: no better)
-(c) runs every audit and prints: recall and precision of the flipped labels on visible, facing LEDs,
+(c) runs every audit and prints: recall and precision of the flipped labels on visible, facing LEDs
+    (and the recall on those the image shows: a hidden LED's label cannot be judged from images),
     the clock offset against the injected one, the mocap dropouts found, and the findings on the
     clean twin (same predictions, since the frames are the same: every finding there is false)
 (d) trains again with the exported exclusion list (rows with a finding of the label kinds,
@@ -196,16 +197,21 @@ def led_scores(
 ) -> dict:
     """Recall and precision of the led_label findings against the flipped labels on visible,
     facing LEDs (also split by held-out and in-sample predictions); and of the led_lag findings
-    against the labels wrong only because of the delay."""
+    against the labels wrong only because of the delay. `led_label_seen` is the recall on the
+    flipped labels of LEDs the image shows (the renderer's `seen_<led>`: drawn, facing, not
+    hidden), with the precision of all led_label findings: a label whose LED no frame shows
+    cannot be judged from images, and 41% of the facing rows' flips are such (docs/audits.md)."""
     lone = lone_visible(index)
     rows = index["row"].to_numpy()
-    flipped, stale = set(), set()
+    flipped, stale, seen = set(), set(), set()
     for name in names:
         label = index[f"led_{name}"].to_numpy()
         wrong = (label >= 0) & (label != truth[f"led_{name}"].to_numpy().astype(int))
         flip = truth[f"flipped_{name}"].to_numpy(bool)
         facing = index[f"facing_{name}"].to_numpy(bool) & lone
         flipped |= {(int(r), name) for r in rows[wrong & flip & facing]}
+        shown = truth[f"seen_{name}"].to_numpy(bool)
+        seen |= {(int(r), name) for r in rows[wrong & flip & facing & shown]}
         stale |= {(int(r), name) for r in rows[wrong & ~flip]}
     held = set(rows[held_out].tolist())
     out = {}
@@ -226,6 +232,14 @@ def led_scores(
             "truth": len(truth_set),
             "found": len(got),
         }
+    got = {(f.row, f.subject) for f in found if f.kind == "led_label"}
+    hit = len(got & seen)
+    out["led_label_seen"] = {
+        **out["led_label"],
+        "recall": hit / len(seen) if seen else float("nan"),
+        "recall_hits": hit,
+        "recall_truth": len(seen),
+    }
     return out
 
 
@@ -287,6 +301,7 @@ def oracle_predictions(
     seen = truth["visible"].to_numpy(bool) & (truth["peer_pixels"].to_numpy() > 0)
     presence = np.where(seen, 0.0, -3.0) + rng.normal(0, 0.6, n)
     pred["p_peak"] = 1 / (1 + np.exp(-presence))
+    pred["p_max_logit"] = presence
     pred["u_pred"] = truth["u"].to_numpy() + rng.normal(0, 3, n)
     pred["v_pred"] = truth["v"].to_numpy() + rng.normal(0, 3, n)
     pred["psi_pred"] = truth["psi"].to_numpy()
@@ -471,7 +486,9 @@ def main() -> int:
             )
         print(f"(b) {len(checkpoints)} model(s), {time.perf_counter() - started:.0f} s", flush=True)
         with Recording.open(faulty) as rec:
-            predictions, notes = predict_rows(rec, checkpoints, device=device)
+            predictions, notes = predict_rows(
+                rec, checkpoints, device=device, flip_tta=AuditConfig().flip_tta
+            )
 
     # (c) every audit; the twin gets the same predictions (same frames, same rows)
     store_name = "oracle.sqlite" if args.oracle > 0 else "ledpretext.sqlite"
@@ -537,6 +554,11 @@ def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> 
           f"{elapsed / 60:.1f} min, torch threads {torch.get_num_threads()})")  # fmt: skip
     print(
         f"flipped LED labels (visible, facing; {FLIP_SHARE:.0%} injected): {rp(leds['led_label'])}"
+    )
+    shown = leds["led_label_seen"]
+    print(
+        f"  of the flips whose LED the image shows: recall {shown['recall']:.2f} "
+        f"({shown['recall_hits']}/{shown['recall_truth']}), precision {shown['precision']:.2f}"
     )
     print(f"  on rows with held-out predictions: {rp(leds['led_label_held_out'])}")
     print(f"  on rows with in-sample predictions: {rp(leds['led_label_in_sample'])}")

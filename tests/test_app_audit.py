@@ -23,6 +23,7 @@ from app.settings import Settings
 from ledpretext.audit import AuditConfig, AuditStore, audit_index, run_audit
 from ledpretext.audit.findings import CALIBRATION, Finding
 from ledpretext.audit.leds import message_ids
+from ledpretext.audit.predictions import predict_rows
 from ledpretext.data import read_exclusions
 from ledpretext.recording import Recording
 
@@ -304,3 +305,23 @@ def test_run_audit_with_a_checkpoint_predicts_every_row(
     # recording: no spread between recordings to tolerate).
     assert "own offset on" in copy.summary["checkpoint_notes"][1]
     assert "too few recordings for its spread" in copy.summary["checkpoint_notes"][1]
+
+
+def test_predict_rows_with_the_flip_keeps_position_and_presence_of_the_plain_pass(
+    tmp_path_factory: pytest.TempPathFactory,
+) -> None:
+    base = dashboard_site(tmp_path_factory)
+    checkpoint = base.runs / base.checkpoint
+    with Recording.open(base.data / base.recording) as rec:
+        plain, _ = predict_rows(rec, [checkpoint])
+        flip, notes = predict_rows(rec, [checkpoint], flip_tta=True)
+        names = rec.led_names
+    assert not any("without the test-time flip" in n for n in notes)
+    for column in ("u_pred", "v_pred", "p_peak", "p_max_logit"):
+        assert np.array_equal(plain[column].to_numpy(), flip[column].to_numpy()), column
+    assert np.isfinite(flip["p_max_logit"]).all()
+    # Heading and LED probabilities are the mean of the two readouts: they move, within range.
+    assert not np.allclose(plain["psi_pred"], flip["psi_pred"])
+    leds = [f"led_{k}_prob" for k in names]
+    assert not np.allclose(plain[leds], flip[leds])
+    assert ((flip[leds] >= 0) & (flip[leds] <= 1)).all().all()

@@ -18,7 +18,13 @@ from ledpretext.audit import datafaults, leds, mocap, projection
 from ledpretext.audit.exclusions import format_exclusion_list, write_exclusion_list
 from ledpretext.audit.findings import KINDS, Finding
 from ledpretext.audit.labelnoise import auc, label_error_posterior, logit
-from ledpretext.audit.predictions import aligned, assign_models, between_rooms, ensemble_leds
+from ledpretext.audit.predictions import (
+    aligned,
+    assign_models,
+    between_rooms,
+    ensemble_headings,
+    ensemble_leds,
+)
 from ledpretext.audit.run import AuditConfig, audit_index
 from ledpretext.audit.store import AuditStore, ExclusionRule
 from ledpretext.data import read_exclusions
@@ -248,6 +254,66 @@ def test_led_audit_without_message_ids_judges_rows_and_leaves_a_blind_model_alon
     assert len(findings) <= 3 and all(s.flagged_rows <= 3 for s in stats)
 
 
+def test_leds_the_model_cannot_see_are_not_evidence_against_their_labels() -> None:
+    # A Pretext model reads a hidden LED as it reads an empty image: about "off", weakly. Counted
+    # as looks, such rows turn "on" labels into findings; the presence gate (the P logit maximum
+    # against the out-of-view rows) keeps them out, and the flips stay found.
+    table = synthetic_table(flip=0.05, seed=9)
+    rng = np.random.default_rng(9)
+    index = table.index
+    pred = noisy_predictions(table, rng, spread=1.0)
+    visible = index["visible"].to_numpy(bool)
+    # Obstacles hide the robot for seconds at a time (whole LED messages): in view but unseen.
+    span = (index["t_ns"].to_numpy() - T0) // 7_000_000_000 * 2 + (index["camera"] == "RM2")
+    hidden = visible & (rng.random(int(span.max()) + 1) < 0.4)[span]
+    strength = np.where(visible & ~hidden, 8.0, 0.0) + rng.normal(0, 1.0, len(index))
+    pred["p_max_logit"] = strength
+    for name in LEDS:
+        z = -1.0 + rng.normal(0, 0.3, len(index))
+        pred.loc[hidden, f"led_{name}_prob"] = 1 / (1 + np.exp(-z[hidden]))
+    shown = {(r, k) for r, k in flipped_visible(table) if not hidden[int(r)]}
+
+    def scores(findings: list[Finding]) -> tuple[float, float]:
+        found = {(f.row, f.subject) for f in findings}
+        truth = flipped_visible(table)
+        return len(found & shown) / len(shown), len(found & truth) / max(len(found), 1)
+
+    every, _ = leds.led_label_findings(index, pred, LEDS, table.events)
+    looks, threshold, notes = leds.evidence_rows(index, pred, LEDS, None)
+    gated, stats = leds.led_label_findings(index, pred, LEDS, table.events, looks=looks)
+    assert 1.0 < threshold < 4.0 and len(notes) == 1 and "heading gate skipped" in notes[0]
+    # Measured: every row 0.57 / 0.22, gated 1.00 / 0.51 (recall of the shown flips, precision).
+    # What is left are hidden rows that pass the gate (5% of them, by its quantile) and read "off".
+    recall, precision = scores(gated)
+    recall_every, precision_every = scores(every)
+    assert recall >= 0.9 and recall_every < 0.8, (recall, recall_every)
+    assert precision > 2 * precision_every, (precision, precision_every)
+    assert all(s.looks < s.rows for s in stats)
+    assert any("cannot make the LED out" in f.explanation for f in gated)  # hidden rows of a flip
+
+
+def test_evidence_gates_on_the_models_heading_and_says_what_it_could_not_gate() -> None:
+    n = 120
+    index = pd.DataFrame({
+        "peer": "RM2", "visible": np.arange(n) >= 60,  # 60 rows without a robot in view
+    })  # fmt: skip
+    psi = np.radians(np.linspace(-180, 180, n, endpoint=False))
+    pred = pd.DataFrame({"row": np.arange(n), "psi_pred": psi, "p_max_logit": np.arange(n) % 60})
+    index["row"] = np.arange(n)
+    azimuths = {"RM2": np.array([0.0, np.pi])}  # front and back LED
+    looks, threshold, notes = leds.evidence_rows(index, pred, ("f", "b"), azimuths)
+    assert threshold == pytest.approx(np.quantile(np.arange(60), 0.95)) and notes == []
+    strong = pred["p_max_logit"].to_numpy() > threshold
+    off = np.degrees(np.abs(np.angle(np.exp(1j * psi))))
+    assert (looks[:, 0] == (strong & (off <= 60))).all()
+    assert (looks[:, 1] == (strong & (off >= 120))).all()
+    few = leds.LedEvidence(min_null_rows=61)
+    blind = pred.drop(columns="psi_pred")
+    looks, threshold, notes = leds.evidence_rows(index, blind, ("f", "b"), azimuths, few)
+    assert looks.all() and np.isnan(threshold) and len(notes) == 2
+    assert "60 out-of-view rows" in notes[0] and "heading gate skipped" in notes[1]
+
+
 def test_clean_labels_give_almost_no_led_findings() -> None:
     table = synthetic_table(seed=8)
     pred = noisy_predictions(table, np.random.default_rng(6))
@@ -353,6 +419,19 @@ def test_projection_faults_both_ways() -> None:
     kinds = {f.kind for f in findings}
     assert kinds == {"projected_inside", "projected_outside"} and stats.auc > 0.9
     assert np.nanmean(sees[index["visible"].to_numpy() & ~wrong]) > 0.9
+
+
+def test_projection_audit_prefers_the_p_logit_maximum_over_the_saturating_peak_share() -> None:
+    index, pred, wrong = presence_table(seed=2)
+    saturated = pred.copy()
+    saturated["p_peak"] = np.minimum(pred["p_peak"] * 4.0, 1.0)  # in-view frames all at 1.0
+    saturated["p_max_logit"] = np.log(pred["p_peak"] / (1 - pred["p_peak"])) * 5.0 + 20.0
+    findings, stats, _ = projection.projection_findings(index, saturated)
+    found, truth = {f.row for f in findings}, set(index["row"][wrong])
+    assert len(found & truth) / len(truth) >= 0.85 and len(found & truth) / len(found) >= 0.8
+    assert all("largest P logit" in f.explanation for f in findings)
+    peak_only, _, _ = projection.projection_findings(index, saturated.drop(columns="p_max_logit"))
+    assert all("of the mass" in f.explanation for f in peak_only)
 
 
 def test_projection_audit_is_skipped_for_a_model_that_cannot_tell() -> None:
@@ -660,6 +739,15 @@ def test_led_ensemble_is_the_mean_logit_of_the_models_that_predicted() -> None:
     assert pooled[0, 1] == 0.5
     assert np.isnan(pooled[1]).all()  # no model predicted row 1 (undecodable frame)
     assert np.isclose(pooled[2, 0], 0.2) and np.isnan(pooled[2, 1])  # one model: its own value
+
+
+def test_heading_ensemble_is_the_circular_mean_across_the_seam() -> None:
+    nan = np.nan
+    deg = np.radians
+    psi = np.array([[deg(170), deg(10), nan, deg(30)], [deg(-170), deg(30), nan, nan]])
+    pooled = np.degrees(ensemble_headings(psi))  # (models 2, rows 4)
+    assert np.isclose(abs(pooled[0]), 180) and np.isclose(pooled[1], 20)  # not 0 at the seam
+    assert np.isnan(pooled[2]) and np.isclose(pooled[3], 30)
 
 
 def test_exclusion_list_round_trips_through_the_training_reader(tmp_path: Path) -> None:

@@ -333,11 +333,71 @@ def stale_label_findings(
 
 
 @dataclass(frozen=True)
+class LedEvidence:
+    """Which facing rows count as a look at an LED (docs/audits.md, "Which rows are evidence").
+
+    A Pretext model reads an LED it cannot see (hidden by an obstacle, or turned away) about as
+    it reads an empty image, i.e. as "off"; an LED labelled on there looks exactly like a label
+    flipped on -> off. Measured on the audit benchmark's room: 41% of the facing rows of flipped
+    labels showed no LED pixel, and with every facing row as evidence 4 of 5 findings were such
+    rows. So a row counts only where the model itself says it sees the robot and that LED.
+    """
+
+    # The row's P logit maximum must exceed this quantile of it over the rows where no robot is in
+    # view (what the model produces when there is nothing to see; no label beyond mocap's "in view").
+    presence_quantile: float = 0.95
+    # The model's own heading within this of the LED's azimuth: where W_l = cos(Psi - a_l) >= 0.5,
+    # the part of the map the pretext loss trains that LED on.
+    max_angle_deg: float = 60.0
+    min_null_rows: int = 50  # fewer out-of-view rows: no presence gate (a note says so)
+
+
+def evidence_rows(
+    index: pd.DataFrame,
+    predictions: pd.DataFrame,
+    led_names: Sequence[str],
+    azimuths: Mapping[str, np.ndarray] | None,
+    options: LedEvidence = LedEvidence(),
+) -> tuple[np.ndarray, float, list[str]]:
+    """(N, n) bool: the rows where the model sees the robot and faces each LED; the presence
+    threshold (NaN without one) and notes on the gates that could not be applied.
+
+    `azimuths` maps each peer to its LEDs' azimuths [rad] in `led_names` order (the robot
+    description); without it, or without `psi_pred`, the heading gate is skipped.
+    """
+    notes: list[str] = []
+    gate = np.ones((len(index), len(led_names)), bool)
+    strength = aligned(predictions, index, "p_max_logit")
+    null = strength[~index["visible"].to_numpy(bool) & np.isfinite(strength)]
+    threshold = float("nan")
+    if len(null) >= options.min_null_rows and options.presence_quantile > 0:
+        threshold = float(np.quantile(null, options.presence_quantile))
+        gate &= (strength > threshold)[:, None]
+    elif options.presence_quantile > 0:
+        notes.append(
+            f"LED evidence: {len(null)} out-of-view rows with a presence score (fewer than "
+            f"{options.min_null_rows}): every facing row counts, seen or hidden"
+        )
+    psi = aligned(predictions, index, "psi_pred")
+    if azimuths is not None and np.isfinite(psi).any() and options.max_angle_deg < 180:
+        az = np.full((len(index), len(led_names)), np.nan)
+        peers = index["peer"].to_numpy()
+        for peer, values in azimuths.items():
+            az[peers == peer] = np.asarray(values, np.float64)
+        off = np.abs(np.angle(np.exp(1j * (psi[:, None] - az))))
+        gate &= off <= np.radians(options.max_angle_deg)  # NaN (no heading) is False
+    elif options.max_angle_deg < 180:
+        notes.append("LED evidence: no LED azimuths or no heading readout: heading gate skipped")
+    return gate, threshold, notes
+
+
+@dataclass(frozen=True)
 class LedAuditStats:
     """Per LED: what the label-noise fit found."""
 
     led: str
     rows: int  # visible, facing rows with a known label and a prediction
+    looks: int  # of those, the rows counted as evidence (the model sees the robot and the LED)
     messages: int  # LED messages those rows fall under (the units judged)
     separation: float  # how far apart the model's scores of off and on LEDs are (d')
     flip_rate_off: float  # estimated share of wrong labels among messages labelled off
@@ -373,32 +433,38 @@ def led_label_findings(
     events: LedEvents | None = None,
     explained: set[tuple[int, str]] | None = None,
     min_per_class: int = 5,
+    looks: np.ndarray | None = None,
 ) -> tuple[list[Finding], list[LedAuditStats]]:
     """Visible, camera-facing LEDs whose label the model contradicts with confidence.
 
     Per LED, `label_error_posterior` on the logit of the model's LED probability, over the rows
-    where that LED faces the camera and its peer is the frame's only visible one, with the rows
-    of one LED message as one unit. Every such row of a message whose label is more likely wrong
-    than right is a finding, scored by that probability. Rows in `explained` (stale labels the
-    clock offset accounts for) are left to that finding and out of the evidence: their true
+    where that LED faces the camera, its peer is the frame's only visible one and, where `looks`
+    (N, n) is given, the model sees the robot and that LED (`evidence_rows`), with the rows of one
+    LED message as one unit. Every
+    facing row of a message whose label is more likely wrong than right is a finding (the label is
+    wrong for the whole message), scored by that probability. Rows in `explained` (stale labels
+    the clock offset accounts for) are left to that finding and out of the evidence: their true
     message is the one before.
     """
     explained = explained or set()
     index = index.reset_index(drop=True)
     lone = lone_visible(index)
+    if looks is None:
+        looks = np.ones((len(index), len(led_names)), bool)
     held = aligned(predictions, index, "held_out")
     units = message_ids(index, events)
     rows = index["row"].to_numpy()
     t0 = int(index["t_ns"].min()) if len(index) else 0
     findings: list[Finding] = []
     stats: list[LedAuditStats] = []
-    for name in led_names:
+    for k, name in enumerate(led_names):
         p = aligned(predictions, index, f"led_{name}_prob")
         label = index[f"led_{name}"].to_numpy()
         stale = np.array([(int(r), name) in explained for r in rows], bool)
-        use = lone & index[f"facing_{name}"].to_numpy(bool) & (label >= 0) & np.isfinite(p)
-        use &= ~stale & (units >= 0)
-        positions = np.flatnonzero(use)
+        facing = lone & index[f"facing_{name}"].to_numpy(bool) & (label >= 0) & np.isfinite(p)
+        facing &= ~stale & (units >= 0)
+        use = facing & looks[:, k]
+        positions = np.flatnonzero(facing)
         fit = label_error_posterior(
             label[use], logit(p[use]), units[use], min_per_class=min_per_class
         )
@@ -406,28 +472,30 @@ def led_label_findings(
             n_units = len(np.unique(units[use]))
             stats.append(
                 LedAuditStats(
-                    name, len(positions), n_units, np.nan, np.nan, np.nan, 0, 0, 0.0,
-                    "too few messages per state, or the model does not see this LED",
+                    name, len(positions), int(use.sum()), n_units, np.nan, np.nan, np.nan, 0, 0,
+                    0.0, "too few messages per state, or the model does not see this LED",
                 )
             )  # fmt: skip
             continue
         p_wrong = pd.Series(fit.p_wrong, index=fit.units)
         frames = pd.Series(fit.count, index=fit.units)
-        flagged = positions[np.isin(units[use], fit.units[fit.flagged])]
+        flagged = positions[np.isin(units[facing], fit.units[fit.flagged])]
         for position, r in zip(flagged, records(index.iloc[flagged]), strict=True):
             unit = units[position]
             given = int(label[position])
             seen = "off" if given else "on"
             n = int(frames[unit])
             sample = "held-out" if held[position] else "in-sample (the model trained on it)"
+            here = "here" if looks[position, k] else "here, where it cannot make the LED out"
             findings.append(
                 row_finding(
                     r,
                     LED_LABEL,
                     float(p_wrong[unit]),
                     f"LED {name} faces the camera and is labelled {'on' if given else 'off'}, "
-                    f"but the model sees it {seen}: p(on) = {p[position]:.2f} here, and the "
-                    f"{n} frame{'s' * (n > 1)} of this LED message make the label wrong with "
+                    f"but the model sees it {seen}: p(on) = {p[position]:.2f} {here}, and the "
+                    f"{n} frame{'s' * (n > 1)} of this LED message where it sees the LED make "
+                    f"the label wrong with "
                     f"probability {p_wrong[unit]:.2f} ({sample} prediction, "
                     f"{(int(r['t_ns']) - t0) / 1e9:.2f} s)",
                     subject=name,
@@ -441,6 +509,7 @@ def led_label_findings(
             LedAuditStats(
                 name,
                 len(positions),
+                int(use.sum()),
                 len(fit.units),
                 fit.separation,
                 fit.flip_rate[0],

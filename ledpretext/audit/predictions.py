@@ -6,9 +6,10 @@ A predictions table has one row per index row it covers:
 |---|---|
 | `row` | index row |
 | `u_pred`, `v_pred` | position readout (argmax of P) [recording px] |
-| `psi_pred` | heading readout [rad] |
-| `led_<name>_prob` | LED-on probability readout |
+| `psi_pred` | heading readout [rad] (with `flip_tta`, the test-time flip's) |
+| `led_<name>_prob` | LED-on probability readout (with `flip_tta`, the test-time flip's) |
 | `p_peak` | share of P_n's mass in the 3x3 cells around its argmax: how sure the model is that a robot is there (P_n is a softmax over cells, so it always sums to one) |
+| `p_max_logit` | the largest logit of P: how strongly the model sees a robot anywhere (unlike `p_peak` it does not saturate; the LED audit compares it with the rows where no robot is in view) |
 | `held_out` | the model that made this prediction did not train on this row |
 | `u_ref_offset`, `v_ref_offset` | that model's own constant offset from the reference point on the recordings of its data config [recording px] (0 where it has none; `reference_offset`) |
 | `u_ref_tolerance`, `v_ref_tolerance` | how far that offset moves between those recordings: a 95% prediction interval's half-width [recording px] (0 where unknown) |
@@ -32,6 +33,7 @@ from scipy import stats
 from tqdm import tqdm
 
 from ledpretext import readout
+from ledpretext.augment import mirror_permutation_for
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
 from ledpretext.configio import from_dict
 from ledpretext.data import DataConfig, apply_self_mask, decode_frame, read_exclusions, split_index
@@ -104,10 +106,16 @@ def predict_rows(
     device: str | torch.device = "cpu",
     batch_size: int = 64,
     progress: bool = False,
+    flip_tta: bool = False,
 ) -> tuple[pd.DataFrame, list[str]]:
     """The predictions table for every row of `rec`, and one note per checkpoint.
 
-    Frames that do not decode get no prediction (NaN); the data audit reports them.
+    Frames that do not decode get no prediction (NaN); the data audit reports them. With
+    `flip_tta` each frame is also read mirrored and heading and LED probabilities are the test-time
+    flip's (`readout.flip_average`; measured better headings, docs/method.md); position, `p_peak`
+    and `p_max_logit` stay the plain pass's, so that they match the model's own reference offset
+    (`reference_offset`, plain readout). A robot whose LEDs have no mirror partners is read plainly,
+    with a note.
     """
     if not checkpoints:
         raise ValueError("give at least one checkpoint")
@@ -120,30 +128,44 @@ def predict_rows(
     index = rec.index
     names = rec.led_names
     out = pd.DataFrame({"row": index["row"].to_numpy(), "held_out": held_out})
-    columns = ["u_pred", "v_pred", "psi_pred", *(f"led_{k}_prob" for k in names), "p_peak"]
+    columns = [
+        "u_pred", "v_pred", "psi_pred", *(f"led_{k}_prob" for k in names), "p_peak", "p_max_logit"
+    ]  # fmt: skip
     # Each model predicts the rows it did not train on (and the first one the rows none held out).
     asked = ~np.stack([t.mask for t in trained])
     asked[0] |= ~held_out
     preds = np.full((len(ckpts), len(index), len(columns)), np.nan)
     notes = [f"{p}: {t.note}" for p, t in zip(checkpoints, trained, strict=True)]
+    mirrors: list[torch.Tensor | None] = []
+    for path, ckpt in zip(checkpoints, ckpts, strict=True):
+        try:
+            mirrors.append(
+                torch.as_tensor(mirror_permutation_for(ckpt.robot)) if flip_tta else None
+            )
+        except ValueError as exc:
+            mirrors.append(None)
+            notes.append(f"{path}: read without the test-time flip ({exc})")
     bar = tqdm(
         total=int(asked.sum()), desc="predict", unit="row", disable=not progress, leave=False
     )
     for k, ckpt in enumerate(ckpts):
         rows = np.flatnonzero(asked[k])
         if len(rows):
-            preds[k, rows] = _predict(rec, ckpt, rows, device, batch_size, bar)
+            preds[k, rows] = _predict(rec, ckpt, rows, device, batch_size, bar, mirrors[k])
     bar.close()
-    # Position, heading and presence from one model: two models' peaks may sit on different parts
-    # of the robot, and their average on neither. LED probabilities pool every model that held the
-    # row out (docs/audits.md): the label audit's precision is limited by the model's own errors.
+    # Position and presence from one model: two models' peaks may sit on different parts of the
+    # robot, and their average on neither. LED probabilities and heading pool every model that
+    # held the row out (docs/audits.md): the label audit's precision is limited by the model's own
+    # errors, and it reads an LED only where the heading faces it.
     values = preds[model_of_row, np.arange(len(index))]
     leds = slice(3, 3 + len(names))
     values[:, leds] = ensemble_leds(preds[:, :, leds])
+    values[:, 2] = ensemble_headings(preds[:, :, 2])
     if len(ckpts) > 1:
         pooled = asked.sum(axis=0)
         notes.append(
-            f"LED probabilities: mean logit of {pooled.min()}-{pooled.max()} models per row "
+            f"LED probabilities and heading: mean logit and circular mean of "
+            f"{pooled.min()}-{pooled.max()} models per row "
             f"({np.mean(pooled > 1):.0%} of rows from more than one)"
         )
     for j, column in enumerate(columns):
@@ -273,6 +295,15 @@ def ensemble_leds(probs: np.ndarray) -> np.ndarray:
     return np.where(count > 0, 1.0 / (1.0 + np.exp(-mean)), np.nan)
 
 
+def ensemble_headings(psi: np.ndarray) -> np.ndarray:
+    """(models, rows) headings [rad], NaN where a model did not predict -> (rows,): the circular
+    mean of the models that did (NaN where none did)."""
+    known = np.isfinite(psi)
+    s = np.where(known, np.sin(psi), 0.0).sum(axis=0)
+    c = np.where(known, np.cos(psi), 0.0).sum(axis=0)
+    return np.where(known.any(axis=0), np.arctan2(s, c), np.nan)
+
+
 def _predict(
     rec: Recording,
     ckpt: Checkpoint,
@@ -280,15 +311,17 @@ def _predict(
     device: str | torch.device,
     batch_size: int,
     bar: tqdm,
+    mirror: torch.Tensor | None = None,
 ) -> np.ndarray:
-    """(len(rows), 4 + n + 1) readouts of one checkpoint, in recording pixels."""
+    """(len(rows), 3 + n + 2) readouts of one checkpoint, in recording pixels; with `mirror` (the
+    LED mirror permutation) heading and LED probabilities are the test-time flip's."""
     device = torch.device(device)
     model, p_norm = load_model(ckpt, device)
     mask = ckpt.config.get("data", {}).get("self_mask", DataConfig().self_mask)
     self_mask = None if mask is None else tuple(float(x) for x in mask)
     size = tuple(model.input_size)
     index = rec.index
-    n_out = 4 + len(rec.led_names)
+    n_out = 5 + len(rec.led_names)
     result = np.full((len(rows), n_out), np.nan)
     for start in range(0, len(rows), batch_size):
         part = rows[start : start + batch_size]
@@ -312,11 +345,19 @@ def _predict(
             psi = readout.heading(p_n, out.sin, out.cos).cpu().numpy()
             leds = readout.led_probabilities(p_n, out.led).cpu().numpy()
             peak = peak_mass(p_n).cpu().numpy()
+            strength = out.p_logit.flatten(1).max(dim=1).values.cpu().numpy()
+            if mirror is not None:
+                read = readout.Readout(model.stride, p_norm)  # type: ignore[arg-type]
+                both = readout.flip_average(
+                    read(out), read(model(tensor.flip(-1))), float(size[0]), mirror
+                )
+                psi = both.psi.cpu().numpy()
+                leds = both.led_prob.cpu().numpy()
         cams = index["camera"].to_numpy()[part[ok]]
         sx = np.array([rec.cameras[c].width / size[0] for c in cams])
         sy = np.array([rec.cameras[c].height / size[1] for c in cams])
         result[start + np.array(ok)] = np.column_stack(
-            [uv[:, 0] * sx, uv[:, 1] * sy, psi, leds, peak]
+            [uv[:, 0] * sx, uv[:, 1] * sy, psi, leds, peak, strength]
         )
     return result
 

@@ -4,6 +4,7 @@ camera calibration the model's positions disagree with by a constant offset (pur
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -65,15 +66,18 @@ def projection_findings(
 ) -> tuple[list[Finding], ProjectionStats, np.ndarray]:
     """Frames where the model confidently contradicts mocap's "in view".
 
-    `label_error_posterior` on the logit of the presence score (`p_peak`) against the index's
-    `visible`, one frame per unit. Also returns, per index row, whether the model sees the peer
-    (the fit's class 1 is the more likely one; NaN where not judged), for the calibration audit.
+    `label_error_posterior` on a presence score against the index's `visible`, one frame per
+    unit: the largest P logit (`p_max_logit`) where the predictions have it, else the logit of
+    `p_peak`. (Measured on the audit benchmark's room, seed-0 Table I model: AUC 0.85 against
+    mocap's "in view" for the logit, 0.78 for `p_peak`, which saturates at 1 on half the
+    in-view frames.) Also returns, per index row, whether the model sees the peer (the fit's
+    class 1 is the more likely one; NaN where not judged), for the calibration audit.
     """
     index = index.reset_index(drop=True)
     stats = ProjectionStats()
     sees = np.full(len(index), np.nan)
     frames = frame_rows(index)
-    score = aligned(predictions, frames, "p_peak")
+    score, describe = presence_score(predictions, frames)
     use = np.isfinite(score)
     frames, score = frames[use], score[use]
     stats.n_frames = len(frames)
@@ -88,7 +92,7 @@ def projection_findings(
             f"{stats.auc:.2f} < {options.min_auc}: projection audit skipped"
         )
         return [], stats, sees
-    fit = label_error_posterior(labels.astype(np.int64), logit(score))
+    fit = label_error_posterior(labels.astype(np.int64), score)
     if fit is None:
         stats.note = "too few frames with or without the peer in view"
         return [], stats, sees
@@ -96,7 +100,7 @@ def projection_findings(
     # Units are the frames in order (ids 0..n-1), so the fit's arrays line up with `frames`.
     p_wrong = fit.p_wrong
     sees[frames.index.to_numpy()] = np.where(labels, 1.0 - p_wrong, p_wrong)
-    mean_in = float(score[labels].mean())
+    typical = describe(float(np.median(score[labels])))
     findings = []
     t0 = int(index["t_ns"].min())
     flagged = np.flatnonzero(fit.flagged)
@@ -106,9 +110,9 @@ def projection_findings(
             stats.flagged_inside += 1
             text = (
                 f"mocap projects {r['peer']} into the image at ({r['u']:.0f}, {r['v']:.0f}) px, "
-                f"{r['depth']:.2f} m away, but the model's P_n peak holds only {score[k]:.0%} of "
-                f"the mass (in-view frames: {mean_in:.0%} on average; {when}): occluded, or "
-                "the pose is wrong"
+                f"{r['depth']:.2f} m away, but the model barely sees a robot: "
+                f"{describe(score[k])} (in-view frames: {typical} in the median; {when}): "
+                "occluded, or the pose is wrong"
             )
             kind = PROJECTED_INSIDE
         else:
@@ -120,17 +124,28 @@ def projection_findings(
             )
             u, v = predictions_at(predictions, int(r["row"]))
             text = (
-                f"mocap puts {r['peer']} {where}, but the model's P_n peak holds {score[k]:.0%} "
-                f"of the mass at ({u:.0f}, {v:.0f}) px, as on in-view frames ({mean_in:.0%} on "
-                f"average; {when})"
+                f"mocap puts {r['peer']} {where}, but the model sees a robot at ({u:.0f}, "
+                f"{v:.0f}) px: {describe(score[k])}, as on in-view frames ({typical} in the "
+                f"median; {when})"
             )
             kind = PROJECTED_OUTSIDE
         findings.append(
             row_finding(
-                r, kind, float(p_wrong[k]), text, subject=str(r["peer"]), p_peak=float(score[k])
+                r, kind, float(p_wrong[k]), text, subject=str(r["peer"]), presence=float(score[k])
             )
         )
     return findings, stats, sees
+
+
+def presence_score(
+    predictions: pd.DataFrame, rows: pd.DataFrame
+) -> tuple[np.ndarray, Callable[[float], str]]:
+    """Per row, how strongly the model sees a robot (a logit), and how to say a value of it."""
+    strength = aligned(predictions, rows, "p_max_logit")
+    if np.isfinite(strength).any():
+        return strength, lambda x: f"largest P logit {x:.1f}"
+    peak = aligned(predictions, rows, "p_peak")
+    return logit(peak), lambda x: f"P_n peak holds {1 / (1 + np.exp(-x)):.0%} of the mass"
 
 
 def predictions_at(predictions: pd.DataFrame, row: int) -> tuple[float, float]:

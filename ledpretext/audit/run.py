@@ -24,7 +24,7 @@ from ledpretext.audit.store import AuditStore, now_utc
 from ledpretext.configio import to_dict
 from ledpretext.errors import ConfigError
 from ledpretext.recording import Recording
-from ledpretext.robots import CameraIntrinsics
+from ledpretext.robots import CameraIntrinsics, LedSpec
 
 
 @dataclass
@@ -42,6 +42,12 @@ class AuditConfig:
     offset_step_ms: float = 5.0  # grid of the offset search [ms]
     offset_tolerance_ms: float = 25.0  # the offset's confidence: P(|error| <= this)
     min_offset_ms: float = 20.0  # smaller offsets are not reported as a fault [ms]
+    # LED-label evidence (docs/audits.md): a facing row counts where the model's P logit maximum
+    # beats this quantile of it on the out-of-view rows (0: every row) and its heading is within
+    # led_max_angle_deg of the LED (180: any)
+    led_presence_quantile: float = 0.95
+    led_max_angle_deg: float = 60.0
+    flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
     min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
     bootstrap: int = 200  # resamples for the offset and calibration intervals
@@ -62,6 +68,8 @@ class AuditConfig:
             ("offset_tolerance_ms", self.offset_tolerance_ms > 0),
             ("bootstrap", self.bootstrap >= 10),
             ("batch_size", self.batch_size >= 1),
+            ("led_presence_quantile", 0 <= self.led_presence_quantile < 1),
+            ("led_max_angle_deg", 0 < self.led_max_angle_deg <= 180),
         ]
         for name, ok in checks:
             if not ok:
@@ -79,6 +87,9 @@ class AuditConfig:
             bootstrap=self.bootstrap,
             seed=self.seed,
         )
+
+    def evidence_options(self) -> leds.LedEvidence:
+        return leds.LedEvidence(self.led_presence_quantile, self.led_max_angle_deg)
 
     def projection_options(self) -> projection.ProjectionOptions:
         return projection.ProjectionOptions(
@@ -108,9 +119,12 @@ def audit_index(
     predictions: pd.DataFrame | None = None,
     read_jpeg: Callable[[int], bytes] | None = None,
     config: AuditConfig | None = None,
+    led_azimuths: Mapping[str, np.ndarray] | None = None,
 ) -> AuditResult:
     """Every audit over one recording's data. Without predictions the model audits are skipped;
-    without `read_jpeg` the images are not decoded."""
+    without `read_jpeg` the images are not decoded; `led_azimuths` (peer -> its LEDs' azimuths in
+    `led_names` order) lets the LED-label audit count only rows where the model's heading faces
+    the LED."""
     config = config or AuditConfig()
     index = index.reset_index(drop=True)
     period = leds.frame_period_s(index)
@@ -140,7 +154,7 @@ def audit_index(
             else None,
         }
         found, model_notes = _model_audits(
-            index, predictions, led_names, led_events, cameras, config, summary
+            index, predictions, led_names, led_events, cameras, config, summary, led_azimuths
         )
         findings += found
         notes += model_notes
@@ -157,6 +171,7 @@ def _model_audits(
     cameras: Mapping[str, CameraIntrinsics],
     config: AuditConfig,
     summary: dict[str, Any],
+    led_azimuths: Mapping[str, np.ndarray] | None = None,
 ) -> tuple[list[Finding], list[str]]:
     """LED, clock-offset and projection audits; what they measured goes into `summary`."""
     findings: list[Finding] = []
@@ -169,8 +184,13 @@ def _model_audits(
     stale = leds.stale_label_findings(index, led_events, led_names, estimates)
     findings += stale
     explained = {(int(f.row), str(f.subject)) for f in stale if f.row is not None}
+    looks, threshold, evidence_notes = leds.evidence_rows(
+        index, predictions, led_names, led_azimuths, config.evidence_options()
+    )
+    summary["led_evidence"] = {"presence_threshold": threshold, "looks": int(looks.sum())}
+    notes += evidence_notes
     led_findings, led_stats = leds.led_label_findings(
-        index, predictions, led_names, led_events, explained
+        index, predictions, led_names, led_events, explained, looks=looks
     )
     findings += led_findings
     summary["led_labels"] = [asdict(s) for s in led_stats]
@@ -205,7 +225,14 @@ def audit_recording(
         predictions=predictions,
         read_jpeg=rec.jpeg if config.images else None,
         config=config,
+        led_azimuths={r: _azimuths(rec.robots[r].leds, rec.led_names) for r in robots},
     )
+
+
+def _azimuths(specs: Sequence[LedSpec], names: Sequence[str]) -> np.ndarray:
+    """The robot's LED azimuths [rad] in `names` order (NaN for an LED it does not have)."""
+    by_name = {led.name: led.azimuth for led in specs}
+    return np.array([by_name.get(n, np.nan) for n in names], np.float64)
 
 
 def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
@@ -227,6 +254,7 @@ def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
                 device=resolve_device(config.device),
                 batch_size=config.batch_size,
                 progress=config.progress,
+                flip_tta=config.flip_tta,
             )
         result = audit_recording(rec, predictions, config)
     result.summary["checkpoint_notes"] = notes
