@@ -339,8 +339,9 @@ class LedEvidence:
     A Pretext model reads an LED it cannot see (hidden by an obstacle, or turned away) about as
     it reads an empty image, i.e. as "off"; an LED labelled on there looks exactly like a label
     flipped on -> off. Measured on the audit benchmark's room: 41% of the facing rows of flipped
-    labels showed no LED pixel, and with every facing row as evidence 4 of 5 findings were such
-    rows. So a row counts only where the model itself says it sees the robot and that LED.
+    labels showed no LED pixel, and with every facing row as evidence 4 of 5 findings were labels
+    that were right. So a row counts only where the model itself says it sees the robot and that
+    LED.
     """
 
     # The row's P logit maximum must exceed this quantile of it over the rows where no robot is in
@@ -440,11 +441,10 @@ def led_label_findings(
     Per LED, `label_error_posterior` on the logit of the model's LED probability, over the rows
     where that LED faces the camera, its peer is the frame's only visible one and, where `looks`
     (N, n) is given, the model sees the robot and that LED (`evidence_rows`), with the rows of one
-    LED message as one unit. Every
-    facing row of a message whose label is more likely wrong than right is a finding (the label is
-    wrong for the whole message), scored by that probability. Rows in `explained` (stale labels
-    the clock offset accounts for) are left to that finding and out of the evidence: their true
-    message is the one before.
+    LED message as one unit. Every facing row of a message whose label is more likely wrong than
+    right is a finding (the label is wrong for the whole message), scored by that probability.
+    Rows in `explained` (stale labels the clock offset accounts for) are left to that finding and
+    out of the evidence: their true message is the one before.
     """
     explained = explained or set()
     index = index.reset_index(drop=True)
