@@ -42,10 +42,11 @@ class AuditConfig:
     offset_step_ms: float = 5.0  # grid of the offset search [ms]
     offset_tolerance_ms: float = 25.0  # the offset's confidence: P(|error| <= this)
     min_offset_ms: float = 20.0  # smaller offsets are not reported as a fault [ms]
-    # LED-label evidence (docs/audits.md): a facing row counts where the model's P logit maximum
-    # beats this quantile of it on the out-of-view rows (0: every row) and its heading is within
-    # led_max_angle_deg of the LED (180: any)
+    # LED-label evidence (docs/audits.md): a facing row counts where the model's largest P logit
+    # beats this quantile of it on the out-of-view rows (0: every row)
     led_presence_quantile: float = 0.95
+    # LED-label evidence: and where the model's heading is within this of the LED's azimuth
+    # [deg] (180: any)
     led_max_angle_deg: float = 60.0
     flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
