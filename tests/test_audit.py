@@ -434,6 +434,30 @@ def test_projection_audit_prefers_the_p_logit_maximum_over_the_saturating_peak_s
     assert all("of the mass" in f.explanation for f in peak_only)
 
 
+def test_an_out_of_view_robot_whose_body_reaches_into_the_image_is_not_judged() -> None:
+    from ledpretext.robots import robomaster_s1
+
+    radius = projection.robot_radius(robomaster_s1("RM2"))
+    assert 0.1 < radius < 0.3  # the farthest LED from the reference point [m]
+    index = frame_index(2.0)  # 6 rows, RM1 sees RM2 at 1 m
+    index["depth"] = 1.0
+    index["visible"] = [True, False, False, False, False, False]
+    margin = CAM.fx * radius  # px at 1 m
+    index["u"] = [80.0, -0.5 * margin, -2.0 * margin, CAM.width + 0.5 * margin, 80.0, np.nan]
+    index["v"] = 45.0
+    near = projection.partly_in_view(index, {"RM1": CAM}, {"RM2": radius})
+    # In view: not ambiguous; half a radius past either border or inside the image (an untrusted
+    # lens corner): ambiguous; two radii past, or behind the camera (NaN): out of view.
+    assert near.tolist() == [False, True, False, True, True, False]
+    assert not projection.partly_in_view(index, {"RM1": CAM}, {"RM2": 0.0}).any()
+    index, pred, _ = presence_table(seed=3)
+    ambiguous = np.zeros(len(index), bool)
+    ambiguous[~index["visible"].to_numpy(bool)] = True  # every out-of-view frame
+    findings, stats, _ = projection.projection_findings(index, pred, ambiguous=ambiguous)
+    assert stats.partly_in_view == int((~index["visible"]).sum())
+    assert "needs frames with and without" in stats.note and findings == []
+
+
 def test_projection_audit_is_skipped_for_a_model_that_cannot_tell() -> None:
     index, pred, _ = presence_table(seed=1)
     pred["p_peak"] = np.random.default_rng(0).uniform(0.1, 0.2, len(pred))

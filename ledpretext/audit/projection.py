@@ -4,7 +4,7 @@ camera calibration the model's positions disagree with by a constant offset (pur
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -21,6 +21,7 @@ from ledpretext.audit.findings import (
 )
 from ledpretext.audit.labelnoise import auc, label_error_posterior, logit
 from ledpretext.audit.predictions import aligned
+from ledpretext.robots import CameraIntrinsics, RobotDescription
 
 
 @dataclass(frozen=True)
@@ -43,6 +44,7 @@ class ProjectionStats:
     separation: float = float("nan")  # d' of the presence logits of in-view and out-of-view
     flagged_outside: int = 0
     flagged_inside: int = 0
+    partly_in_view: int = 0  # out-of-view frames left out: the robot's body reaches into the image
     note: str = ""
     calibration: dict[str, dict] = field(default_factory=dict)  # per camera
 
@@ -59,10 +61,57 @@ def frame_rows(index: pd.DataFrame) -> pd.DataFrame:
     return index[keep]
 
 
+def partly_in_view(
+    index: pd.DataFrame, cameras: Mapping[str, CameraIntrinsics], radius_m: Mapping[str, float]
+) -> np.ndarray:
+    """Per row: mocap says the peer is out of view, but its reference point projects within the
+    peer's own radius (`radius_m` per peer, `robot_radius`) of the image, so part of its body
+    shows.
+
+    Mocap's "in view" is about one point, inside the image and inside the radius where the lens
+    model is trusted; a robot whose centre is a few pixels past the border, or close to the camera
+    at the image's edge, still fills part of the frame, and a model that sees it there is right.
+    Measured on the audit benchmark's clean room (seed-0 Table I model): of 35 false
+    `projected_outside` findings, 26 had the centre 1-11 px past the border and 9 inside the
+    image beyond the trusted lens radius (at its edges, 0.4-1.2 m away); about 2,800 robot pixels
+    drawn on average.
+    """
+    visible = index["visible"].to_numpy(bool)
+    u, v = index["u"].to_numpy(np.float64), index["v"].to_numpy(np.float64)
+    depth = index["depth"].to_numpy(np.float64)
+    out = np.zeros(len(index), bool)
+    for (camera, peer), part in index.groupby(["camera", "peer"], sort=False):
+        cam, radius = cameras.get(str(camera)), float(radius_m.get(str(peer), 0.0))
+        if cam is None or radius <= 0:
+            continue
+        at = part.index.to_numpy()
+        with np.errstate(invalid="ignore", divide="ignore"):
+            margin = max(cam.fx, cam.fy) * radius / depth[at]
+            near = (
+                (depth[at] > 0)
+                & (u[at] > -margin) & (u[at] < cam.width + margin)
+                & (v[at] > -margin) & (v[at] < cam.height + margin)
+            )  # fmt: skip
+        out[at] = near & ~visible[at]
+    return out
+
+
+def robot_radius(robot: RobotDescription) -> float:
+    """How far the robot's body reaches from its reference point in the image plane's sense [m]:
+    the farthest LED (LEDs sit on the chassis' outside); 0 when the description has no LED
+    positions."""
+    ref = np.asarray(robot.reference_point, np.float64)
+    if not robot.leds:
+        return 0.0
+    pos = np.array([led.position for led in robot.leds], np.float64)
+    return float(np.max(np.linalg.norm(pos - ref, axis=1)))
+
+
 def projection_findings(
     index: pd.DataFrame,
     predictions: pd.DataFrame,
     options: ProjectionOptions = ProjectionOptions(),
+    ambiguous: np.ndarray | None = None,
 ) -> tuple[list[Finding], ProjectionStats, np.ndarray]:
     """Frames where the model confidently contradicts mocap's "in view".
 
@@ -71,12 +120,17 @@ def projection_findings(
     `p_peak`. (Measured on the audit benchmark's room, seed-0 Table I model: AUC 0.85 against
     mocap's "in view" for the logit, 0.78 for `p_peak`, which saturates at 1 on half the
     in-view frames.) Also returns, per index row, whether the model sees the peer (the fit's
-    class 1 is the more likely one; NaN where not judged), for the calibration audit.
+    class 1 is the more likely one; NaN where not judged), for the calibration audit. Rows in
+    `ambiguous` (per index row; `partly_in_view`) are not judged.
     """
     index = index.reset_index(drop=True)
     stats = ProjectionStats()
     sees = np.full(len(index), np.nan)
     frames = frame_rows(index)
+    if ambiguous is not None:
+        left_out = np.asarray(ambiguous, bool)[frames.index.to_numpy()]
+        stats.partly_in_view = int(left_out.sum())
+        frames = frames[~left_out]
     score, describe = presence_score(predictions, frames)
     use = np.isfinite(score)
     frames, score = frames[use], score[use]

@@ -121,11 +121,13 @@ def audit_index(
     read_jpeg: Callable[[int], bytes] | None = None,
     config: AuditConfig | None = None,
     led_azimuths: Mapping[str, np.ndarray] | None = None,
+    peer_radius_m: Mapping[str, float] | None = None,
 ) -> AuditResult:
     """Every audit over one recording's data. Without predictions the model audits are skipped;
     without `read_jpeg` the images are not decoded; `led_azimuths` (peer -> its LEDs' azimuths in
     `led_names` order) lets the LED-label audit count only rows where the model's heading faces
-    the LED."""
+    the LED; `peer_radius_m` (peer -> `projection.robot_radius`) lets the projection audit leave
+    out frames where an out-of-view robot still reaches into the image."""
     config = config or AuditConfig()
     index = index.reset_index(drop=True)
     period = leds.frame_period_s(index)
@@ -155,8 +157,9 @@ def audit_index(
             else None,
         }
         found, model_notes = _model_audits(
-            index, predictions, led_names, led_events, cameras, config, summary, led_azimuths
-        )
+            index, predictions, led_names, led_events, cameras, config, summary, led_azimuths,
+            peer_radius_m,
+        )  # fmt: skip
         findings += found
         notes += model_notes
     summary["notes"] = notes
@@ -173,6 +176,7 @@ def _model_audits(
     config: AuditConfig,
     summary: dict[str, Any],
     led_azimuths: Mapping[str, np.ndarray] | None = None,
+    peer_radius_m: Mapping[str, float] | None = None,
 ) -> tuple[list[Finding], list[str]]:
     """LED, clock-offset and projection audits; what they measured goes into `summary`."""
     findings: list[Finding] = []
@@ -198,7 +202,8 @@ def _model_audits(
     notes += [f"LED {s.led}: {s.note}" for s in led_stats if s.note]
 
     options = config.projection_options()
-    projected, stats, sees = projection.projection_findings(index, predictions, options)
+    ambiguous = projection.partly_in_view(index, cameras, peer_radius_m) if peer_radius_m else None
+    projected, stats, sees = projection.projection_findings(index, predictions, options, ambiguous)
     findings += projected
     widths = {c: cam.width for c, cam in cameras.items()}
     calibration, cal_summary = projection.calibration_findings(
@@ -227,6 +232,7 @@ def audit_recording(
         read_jpeg=rec.jpeg if config.images else None,
         config=config,
         led_azimuths={r: _azimuths(rec.robots[r].leds, rec.led_names) for r in robots},
+        peer_radius_m={r: projection.robot_radius(rec.robots[r]) for r in robots},
     )
 
 
