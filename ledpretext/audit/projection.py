@@ -97,9 +97,8 @@ def partly_in_view(
 
 
 def robot_radius(robot: RobotDescription) -> float:
-    """How far the robot's body reaches from its reference point in the image plane's sense [m]:
-    the farthest LED (LEDs sit on the chassis' outside); 0 when the description has no LED
-    positions."""
+    """How far the robot's body reaches from its reference point [m], taken as the distance of
+    its farthest LED (LEDs sit on the outside of the chassis); 0 without LEDs."""
     ref = np.asarray(robot.reference_point, np.float64)
     if not robot.leds:
         return 0.0
