@@ -21,6 +21,7 @@ from ledpretext.audit.findings import (
 )
 from ledpretext.audit.labelnoise import label_error_posterior, logit
 from ledpretext.audit.predictions import aligned
+from ledpretext.geometry import angle_difference
 
 LedEvents = Mapping[str, tuple[np.ndarray, np.ndarray]]  # robot -> (t_ns (K,), states (K, n))
 
@@ -385,7 +386,7 @@ def evidence_rows(
         peers = index["peer"].to_numpy()
         for peer, values in azimuths.items():
             az[peers == peer] = np.asarray(values, np.float64)
-        off = np.abs(np.angle(np.exp(1j * (psi[:, None] - az))))
+        off = angle_difference(psi[:, None], az)
         gate &= off <= np.radians(options.max_angle_deg)  # NaN (no heading) is False
     elif options.max_angle_deg < 180:
         notes.append("LED evidence: no LED azimuths or no heading readout: heading gate skipped")

@@ -323,6 +323,7 @@ def _predict(
     index = rec.index
     n_out = 5 + len(rec.led_names)
     result = np.full((len(rows), n_out), np.nan)
+    read = readout.Readout(model.stride, p_norm)  # type: ignore[arg-type]
     for start in range(0, len(rows), batch_size):
         part = rows[start : start + batch_size]
         images, ok = [], []
@@ -340,19 +341,15 @@ def _predict(
         tensor = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0).to(device)
         with torch.no_grad():
             out = model(tensor)
-            p_n = readout.normalize_p(out.p_logit, out.p, p_norm)  # type: ignore[arg-type]
-            uv = readout.position(out.p_logit, model.stride).cpu().numpy()
-            psi = readout.heading(p_n, out.sin, out.cos).cpu().numpy()
-            leds = readout.led_probabilities(p_n, out.led).cpu().numpy()
-            peak = peak_mass(p_n).cpu().numpy()
+            plain = read(out)
+            uv = plain.uv.cpu().numpy()
+            peak = peak_mass(plain.p_n).cpu().numpy()
             strength = out.p_logit.flatten(1).max(dim=1).values.cpu().numpy()
-            if mirror is not None:
-                read = readout.Readout(model.stride, p_norm)  # type: ignore[arg-type]
-                both = readout.flip_average(
-                    read(out), read(model(tensor.flip(-1))), float(size[0]), mirror
-                )
-                psi = both.psi.cpu().numpy()
-                leds = both.led_prob.cpu().numpy()
+            if mirror is not None:  # heading and LEDs from both passes, the rest from the plain one
+                mirrored = read(model(tensor.flip(-1)))
+                plain = readout.flip_average(plain, mirrored, float(size[0]), mirror)
+            psi = plain.psi.cpu().numpy()
+            leds = plain.led_prob.cpu().numpy()
         cams = index["camera"].to_numpy()[part[ok]]
         sx = np.array([rec.cameras[c].width / size[0] for c in cams])
         sy = np.array([rec.cameras[c].height / size[1] for c in cams])
