@@ -29,7 +29,7 @@ from ledpretext.audit.run import AuditConfig, audit_index
 from ledpretext.audit.store import AuditStore, ExclusionRule
 from ledpretext.data import read_exclusions
 from ledpretext.errors import ConfigError
-from ledpretext.robots import ROBOMASTER_CAMERA
+from ledpretext.robots import ROBOMASTER_CAMERA, CameraIntrinsics
 
 LEDS = ("bf", "bb", "tl", "tr")
 T0 = 1_700_000_000_000_000_000
@@ -281,7 +281,8 @@ def test_leds_the_model_cannot_see_are_not_evidence_against_their_labels() -> No
     every, _ = leds.led_label_findings(index, pred, LEDS, table.events)
     looks, threshold, notes = leds.evidence_rows(index, pred, LEDS, None)
     gated, stats = leds.led_label_findings(index, pred, LEDS, table.events, looks=looks)
-    assert 1.0 < threshold < 4.0 and len(notes) == 1 and "heading gate skipped" in notes[0]
+    assert 1.0 < threshold < 4.0 and len(notes) == 2 and "heading gate skipped" in notes[0]
+    assert "position gate skipped" in notes[1]  # no robot radius given
     # Measured: every row 0.57 / 0.22, gated 1.00 / 0.51 (recall of the shown flips, precision).
     # What is left are hidden rows that pass the gate (5% of them, by its quantile) and read "off".
     recall, precision = scores(gated)
@@ -301,7 +302,8 @@ def test_evidence_gates_on_the_models_heading_and_says_what_it_could_not_gate() 
     pred = pd.DataFrame({"row": np.arange(n), "psi_pred": psi, "p_max_logit": np.arange(n) % 60})
     index["row"] = np.arange(n)
     azimuths = {"RM2": np.array([0.0, np.pi])}  # front and back LED
-    looks, threshold, notes = leds.evidence_rows(index, pred, ("f", "b"), azimuths)
+    anywhere = leds.LedEvidence(max_offset_radii=float("inf"))  # no position gate
+    looks, threshold, notes = leds.evidence_rows(index, pred, ("f", "b"), azimuths, anywhere)
     assert threshold == pytest.approx(np.quantile(np.arange(60), 0.95)) and notes == []
     strong = pred["p_max_logit"].to_numpy() > threshold
     off = np.degrees(np.abs(np.angle(np.exp(1j * psi))))
@@ -310,8 +312,30 @@ def test_evidence_gates_on_the_models_heading_and_says_what_it_could_not_gate() 
     few = leds.LedEvidence(min_null_rows=61)
     blind = pred.drop(columns="psi_pred")
     looks, threshold, notes = leds.evidence_rows(index, blind, ("f", "b"), azimuths, few)
-    assert looks.all() and np.isnan(threshold) and len(notes) == 2
+    assert looks.all() and np.isnan(threshold) and len(notes) == 3
     assert "60 out-of-view rows" in notes[0] and "heading gate skipped" in notes[1]
+    assert "position gate skipped" in notes[2]
+
+
+def test_evidence_needs_the_models_p_on_the_peer_mocap_projects() -> None:
+    # A hidden peer while P fires on something else above the presence threshold: the LED maps
+    # read that something, not the peer's LEDs (seed 11's false findings, docs/audits.md).
+    n = 8
+    index = pd.DataFrame({
+        "row": np.arange(n), "peer": "RM2", "visible": True,
+        "u": 300.0, "v": 200.0, "depth": 2.0, "camera": "RM1",
+    })  # fmt: skip
+    # 0-3: P 10 px off, on the robot; 4: 59 px, 5: 61 px off; 6: no readout; 7: no depth
+    du = np.array([10.0, -10.0, 0.0, 5.0, 59.0, 61.0, np.nan, 0.0])
+    pred = pd.DataFrame({"row": np.arange(n), "u_pred": 300.0 + du, "v_pred": 200.0})
+    index.loc[7, "depth"] = np.nan
+    cameras = {"RM1": CameraIntrinsics(width=640, height=360, fx=300.0, fy=300.0, cx=320, cy=180)}
+    reach = projection.radius_px(index, cameras, {"RM2": 0.2})  # 300 * 0.2 / 2 = 30 px
+    assert reach[:7] == pytest.approx(30.0) and np.isnan(reach[7])
+    no_presence = leds.LedEvidence(presence_quantile=0.0, max_angle_deg=180.0)
+    looks, _, notes = leds.evidence_rows(index, pred, ("f",), None, no_presence, reach)
+    assert notes == []
+    assert looks[:, 0].tolist() == [True, True, True, True, True, False, False, False]
 
 
 def test_clean_labels_give_almost_no_led_findings() -> None:

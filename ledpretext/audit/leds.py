@@ -351,6 +351,10 @@ class LedEvidence:
     # The model's own heading within this of the LED's azimuth: where W_l = cos(Psi - a_l) >= 0.5,
     # the part of the map the pretext loss trains that LED on.
     max_angle_deg: float = 60.0
+    # The model's P argmax within this many of the peer's radii (at the row's depth) of mocap's
+    # projection of it: the model looks at this peer, not at something else that fires P. P sits
+    # on a facing LED, up to one radius from the reference point (docs/results.md).
+    max_offset_radii: float = 2.0
     min_null_rows: int = 50  # fewer out-of-view rows: no presence gate (a note says so)
 
 
@@ -360,12 +364,15 @@ def evidence_rows(
     led_names: Sequence[str],
     azimuths: Mapping[str, np.ndarray] | None,
     options: LedEvidence = LedEvidence(),
+    radius_px: np.ndarray | None = None,
 ) -> tuple[np.ndarray, float, list[str]]:
     """(N, n) bool: the rows where the model sees the robot and faces each LED; the presence
     threshold (NaN without one) and notes on the gates that could not be applied.
 
     `azimuths` maps each peer to its LEDs' azimuths [rad] in `led_names` order (the robot
-    description); without it, or without `psi_pred`, the heading gate is skipped.
+    description); without it, or without `psi_pred`, the heading gate is skipped. `radius_px`
+    (per row, the peer's radius in pixels at its depth; `projection.radius_px`) enables the
+    position gate; it also needs `u_pred`, `v_pred` and the index's projection `u`, `v`.
     """
     notes: list[str] = []
     gate = np.ones((len(index), len(led_names)), bool)
@@ -390,7 +397,41 @@ def evidence_rows(
         gate &= off <= np.radians(options.max_angle_deg)  # NaN (no heading) is False
     elif options.max_angle_deg < 180:
         notes.append("LED evidence: no LED azimuths or no heading readout: heading gate skipped")
+    if np.isfinite(options.max_offset_radii):
+        near = near_projection(index, predictions, radius_px, options.max_offset_radii)
+        if near is None:
+            notes.append(
+                "LED evidence: no projection, robot radius or position readout: position gate "
+                "skipped"
+            )
+        else:
+            gate &= near[:, None]
     return gate, threshold, notes
+
+
+def near_projection(
+    index: pd.DataFrame,
+    predictions: pd.DataFrame,
+    radius_px: np.ndarray | None,
+    radii: float,
+) -> np.ndarray | None:
+    """Per row: the model's P argmax lies within `radii` of the peer's radii of mocap's projection
+    (False where either is missing); None when the gate cannot be applied at all.
+
+    Measured on the audit benchmark's room (seed 11) with the 2026-12-18 seed-0 Table I model:
+    136 of its 137 false `led_label` findings were LEDs the image did not show, on frames whose
+    peer was hidden while P fired elsewhere above the presence threshold; with this gate at 1 to
+    3 radii precision went from 0.66 to 0.81-0.83 and no shown flip was lost (docs/audits.md).
+    """
+    if radius_px is None or not {"u", "v"} <= set(index.columns):
+        return None
+    u, v = aligned(predictions, index, "u_pred"), aligned(predictions, index, "v_pred")
+    if not np.isfinite(u).any():
+        return None
+    du = u - index["u"].to_numpy(np.float64)
+    dv = v - index["v"].to_numpy(np.float64)
+    with np.errstate(invalid="ignore"):
+        return np.hypot(du, dv) <= radii * np.asarray(radius_px, np.float64)  # NaN is False
 
 
 @dataclass(frozen=True)

@@ -79,21 +79,31 @@ def partly_in_view(
     visible = index["visible"].to_numpy(bool)
     u, v = index["u"].to_numpy(np.float64), index["v"].to_numpy(np.float64)
     depth = index["depth"].to_numpy(np.float64)
-    out = np.zeros(len(index), bool)
-    for (camera, peer), part in index.groupby(["camera", "peer"], sort=False):
-        cam, radius = cameras.get(str(camera)), float(radius_m.get(str(peer), 0.0))
-        if cam is None or radius <= 0:
-            continue
-        at = part.index.to_numpy()
-        with np.errstate(invalid="ignore", divide="ignore"):
-            margin = max(cam.fx, cam.fy) * radius / depth[at]
-            near = (
-                (depth[at] > 0)
-                & (u[at] > -margin) & (u[at] < cam.width + margin)
-                & (v[at] > -margin) & (v[at] < cam.height + margin)
-            )  # fmt: skip
-        out[at] = near & ~visible[at]
-    return out
+    margin = radius_px(index, cameras, radius_m)
+    width = index["camera"].map(lambda c: cameras[c].width if c in cameras else np.nan)
+    height = index["camera"].map(lambda c: cameras[c].height if c in cameras else np.nan)
+    with np.errstate(invalid="ignore"):
+        near = (
+            (depth > 0)
+            & (u > -margin) & (u < width.to_numpy(np.float64) + margin)
+            & (v > -margin) & (v < height.to_numpy(np.float64) + margin)
+        )  # fmt: skip
+    return near & ~visible
+
+
+def radius_px(
+    index: pd.DataFrame, cameras: Mapping[str, CameraIntrinsics], radius_m: Mapping[str, float]
+) -> np.ndarray:
+    """Per row, the peer's radius (`radius_m` per peer) in pixels at its depth; NaN where the
+    camera, the radius or a positive depth is missing."""
+    focal = index["camera"].map(
+        lambda c: max(cameras[c].fx, cameras[c].fy) if c in cameras else np.nan
+    )
+    radius = index["peer"].map(lambda p: radius_m.get(str(p), 0.0) or np.nan)
+    depth = index["depth"].to_numpy(np.float64)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = focal.to_numpy(np.float64) * radius.to_numpy(np.float64) / depth
+    return np.where(depth > 0, out, np.nan)
 
 
 def robot_radius(robot: RobotDescription) -> float:

@@ -48,6 +48,9 @@ class AuditConfig:
     # LED-label evidence: and where the model's heading is within this of the LED's azimuth
     # [deg] (180: any)
     led_max_angle_deg: float = 60.0
+    # LED-label evidence: and where the model's P argmax is within this many of the peer's radii
+    # (its farthest LED, at the row's depth) of mocap's projection (inf: anywhere)
+    led_max_offset_radii: float = 2.0
     flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
     min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
@@ -71,6 +74,7 @@ class AuditConfig:
             ("batch_size", self.batch_size >= 1),
             ("led_presence_quantile", 0 <= self.led_presence_quantile < 1),
             ("led_max_angle_deg", 0 < self.led_max_angle_deg <= 180),
+            ("led_max_offset_radii", self.led_max_offset_radii > 0),
         ]
         for name, ok in checks:
             if not ok:
@@ -90,7 +94,9 @@ class AuditConfig:
         )
 
     def evidence_options(self) -> leds.LedEvidence:
-        return leds.LedEvidence(self.led_presence_quantile, self.led_max_angle_deg)
+        return leds.LedEvidence(
+            self.led_presence_quantile, self.led_max_angle_deg, self.led_max_offset_radii
+        )
 
     def projection_options(self) -> projection.ProjectionOptions:
         return projection.ProjectionOptions(
@@ -126,8 +132,9 @@ def audit_index(
     """Every audit over one recording's data. Without predictions the model audits are skipped;
     without `read_jpeg` the images are not decoded; `led_azimuths` (peer -> its LEDs' azimuths in
     `led_names` order) lets the LED-label audit count only rows where the model's heading faces
-    the LED; `peer_radius_m` (peer -> `projection.robot_radius`) lets the projection audit leave
-    out frames where an out-of-view robot still reaches into the image."""
+    the LED; `peer_radius_m` (peer -> `projection.robot_radius`) lets it count only rows where
+    the model's P is on that peer, and the projection audit leave out frames where an out-of-view
+    robot still reaches into the image."""
     config = config or AuditConfig()
     index = index.reset_index(drop=True)
     period = leds.frame_period_s(index)
@@ -189,8 +196,9 @@ def _model_audits(
     stale = leds.stale_label_findings(index, led_events, led_names, estimates)
     findings += stale
     explained = {(int(f.row), str(f.subject)) for f in stale if f.row is not None}
+    reach = projection.radius_px(index, cameras, peer_radius_m) if peer_radius_m else None
     looks, threshold, evidence_notes = leds.evidence_rows(
-        index, predictions, led_names, led_azimuths, config.evidence_options()
+        index, predictions, led_names, led_azimuths, config.evidence_options(), reach
     )
     summary["led_evidence"] = {"presence_threshold": threshold, "looks": int(looks.sum())}
     notes += evidence_notes
