@@ -80,15 +80,20 @@ def partly_in_view(
     u, v = index["u"].to_numpy(np.float64), index["v"].to_numpy(np.float64)
     depth = index["depth"].to_numpy(np.float64)
     margin = radius_px(index, cameras, radius_m)
-    width = index["camera"].map(lambda c: cameras[c].width if c in cameras else np.nan)
-    height = index["camera"].map(lambda c: cameras[c].height if c in cameras else np.nan)
+    width = per_camera(index, {c: cam.width for c, cam in cameras.items()})
+    height = per_camera(index, {c: cam.height for c, cam in cameras.items()})
     with np.errstate(invalid="ignore"):
         near = (
             (depth > 0)
-            & (u > -margin) & (u < width.to_numpy(np.float64) + margin)
-            & (v > -margin) & (v < height.to_numpy(np.float64) + margin)
+            & (u > -margin) & (u < width + margin)
+            & (v > -margin) & (v < height + margin)
         )  # fmt: skip
     return near & ~visible
+
+
+def per_camera(index: pd.DataFrame, values: Mapping[str, float]) -> np.ndarray:
+    """Per row, its camera's value (NaN for a camera not in `values`)."""
+    return index["camera"].astype(str).map(values).to_numpy(np.float64)
 
 
 def radius_px(
@@ -96,13 +101,12 @@ def radius_px(
 ) -> np.ndarray:
     """Per row, the peer's radius (`radius_m` per peer) in pixels at its depth; NaN where the
     camera, the radius or a positive depth is missing."""
-    focal = index["camera"].map(
-        lambda c: max(cameras[c].fx, cameras[c].fy) if c in cameras else np.nan
-    )
-    radius = index["peer"].map(lambda p: radius_m.get(str(p), 0.0) or np.nan)
+    focal = per_camera(index, {c: max(cam.fx, cam.fy) for c, cam in cameras.items()})
+    known = {p: r for p, r in radius_m.items() if r > 0}
+    radius = index["peer"].astype(str).map(known).to_numpy(np.float64)
     depth = index["depth"].to_numpy(np.float64)
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = focal.to_numpy(np.float64) * radius.to_numpy(np.float64) / depth
+        out = focal * radius / depth
     return np.where(depth > 0, out, np.nan)
 
 
