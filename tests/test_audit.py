@@ -161,6 +161,20 @@ def test_posterior_finds_flipped_units_and_their_count() -> None:
     assert single is not None and single.flagged[wrong].mean() < fit.flagged[wrong].mean()
 
 
+def test_flip_rate_prior_keeps_a_lone_wrong_label_of_a_clean_class_judged() -> None:
+    # No "on" label is wrong but one: the plain estimate of that class's flip rate falls toward
+    # 0 and with it the prior odds of any "on" label being wrong, so a label the scores place
+    # with the "off" class stays unflagged. The Beta prior keeps the rate near what it expects.
+    rng = np.random.default_rng(0)
+    scores = np.r_[rng.normal(3.3, 3.2, 200), rng.normal(-3.5, 2.3, 200), -5.0]
+    labels = np.r_[np.ones(200), np.zeros(200), 1].astype(int)
+    plain = label_error_posterior(labels, scores, prior_units=0)
+    fit = label_error_posterior(labels, scores)
+    assert plain is not None and fit is not None
+    assert plain.flip_rate[1] < 0.02 < fit.flip_rate[1]  # measured 0.016, 0.028
+    assert not plain.flagged[-1] and fit.flagged[-1]  # p_wrong 0.47, 0.65
+
+
 def test_posterior_refuses_a_model_that_does_not_see_the_label() -> None:
     rng = np.random.default_rng(2)
     labels = rng.random(200) < 0.5
@@ -223,7 +237,7 @@ def test_led_changes_locked_to_the_frames_give_a_flat_top_but_right_stale_labels
     assert found and found == wrong and all(f.score > 0.8 for f in stale)
 
 
-def test_flipped_labels_are_found_and_stale_ones_left_to_the_offset() -> None:
+def test_flipped_labels_are_found_and_stale_ones_are_no_evidence() -> None:
     table = synthetic_table(delay_s=0.3, flip=0.05, seed=6)
     pred = noisy_predictions(table, np.random.default_rng(3))
     estimates = leds.estimate_clock_offsets(table.index, pred, table.events, LEDS)
@@ -235,7 +249,13 @@ def test_flipped_labels_are_found_and_stale_ones_left_to_the_offset() -> None:
     recall = len(found & truth) / len(truth)
     precision = len(found & truth) / len(found)
     assert recall >= 0.9 and precision >= 0.9, (recall, precision)
-    assert not found & explained
+    # A stale row of a flipped message carries the flipped label: both audits name it, and it
+    # is a finding only where its message was judged wrong.
+    both = found & explained
+    assert both and both <= truth
+    # ...but no evidence: the fit leaves the offset's rows out.
+    _, unexplained = leds.led_label_findings(table.index, pred, LEDS, table.events, set())
+    assert all(s.looks < u.looks for s, u in zip(stats, unexplained, strict=True))
     assert {s.led for s in stats} == set(LEDS) and all(s.separation > 2 for s in stats)
     assert all(0 <= f.score <= 1 and "LED message" in f.explanation for f in findings)
 
@@ -283,12 +303,15 @@ def test_leds_the_model_cannot_see_are_not_evidence_against_their_labels() -> No
     gated, stats = leds.led_label_findings(index, pred, LEDS, table.events, looks=looks)
     assert 1.0 < threshold < 4.0 and len(notes) == 2 and "heading gate skipped" in notes[0]
     assert "position gate skipped" in notes[1]  # no robot radius given
-    # Measured: every row 0.57 / 0.22, gated 1.00 / 0.51 (recall of the shown flips, precision).
-    # What is left are hidden rows that pass the gate (5% of them, by its quantile) and read "off".
+    # Measured: every row 0.33 / 1.00, gated 1.00 / 0.50 (recall of the shown flips, precision).
+    # Every row as evidence, the hidden rows' weak "off" drags the classes together and most
+    # flips go unseen (without the flip rate's prior one LED's fit took them all as flips:
+    # 0.57 / 0.22). Gated, what is left are hidden rows past the gate (5% of them, by its
+    # quantile) that read "off".
     recall, precision = scores(gated)
-    recall_every, precision_every = scores(every)
+    recall_every, _ = scores(every)
     assert recall >= 0.9 and recall_every < 0.8, (recall, recall_every)
-    assert precision > 2 * precision_every, (precision, precision_every)
+    assert precision > 0.4, precision
     assert all(s.looks < s.rows for s in stats)
     assert any("cannot make the LED out" in f.explanation for f in gated)  # hidden rows of a flip
 

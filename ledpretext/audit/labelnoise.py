@@ -56,6 +56,7 @@ def label_error_posterior(
     units: np.ndarray | None = None,
     *,
     prior: float = 0.05,
+    prior_units: float = 20.0,
     min_per_class: int = 5,
     iterations: int = 100,
 ) -> LabelNoise | None:
@@ -105,7 +106,11 @@ def label_error_posterior(
             tau2[c] = max(np.sum(w * excess) / max(w.sum(), 1e-12), 1e-4)
         for c in (0, 1):
             given = label == c
-            rho[c] = min(0.5, float(np.mean(1.0 - r[given])))
+            # The flip rate's posterior mean under a Beta prior worth `prior_units` units at
+            # `prior`: the plain mean can collapse toward 0 (few units flagged -> a lower rate ->
+            # still fewer flagged), and then no label of that class is ever judged wrong.
+            wrong = float(np.sum(1.0 - r[given]))
+            rho[c] = min(0.5, (wrong + prior_units * prior) / (int(given.sum()) + prior_units))
         if mu[1] <= mu[0]:
             return None
         r_new = _posterior_right(label, mean, count, mu, tau2, s2, rho)

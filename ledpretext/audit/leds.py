@@ -348,9 +348,12 @@ class LedEvidence:
     # The row's P logit maximum must exceed this quantile of it over the rows where no robot is in
     # view (what the model produces when there is nothing to see; no label beyond mocap's "in view").
     presence_quantile: float = 0.95
-    # The model's own heading within this of the LED's azimuth: where W_l = cos(Psi - a_l) >= 0.5,
-    # the part of the map the pretext loss trains that LED on.
-    max_angle_deg: float = 60.0
+    # The model's own heading within this of the LED's azimuth: where W_l = cos(Psi - a_l) > 0,
+    # the part of the map the pretext loss trains that LED on at all. Measured on three rooms
+    # (docs/audits.md): 60 deg (W_l >= 0.5) lost a tenth of the shown flips on two of them, since
+    # a dark LED pulls the model's heading away from it and a side LED faces the camera up to
+    # 90 deg off; with the position gate the wider angle no longer costs precision.
+    max_angle_deg: float = 90.0
     # The model's P argmax within this many of the peer's radii (at the row's depth) of mocap's
     # projection of it: the model looks at this peer, not at something else that fires P. P sits
     # on a facing LED, up to one radius from the reference point (docs/results.md).
@@ -485,8 +488,10 @@ def led_label_findings(
     (N, n) is given, the model sees the robot and that LED (`evidence_rows`), with the rows of one
     LED message as one unit. Every facing row of a message whose label is more likely wrong than
     right is a finding (the label is wrong for the whole message), scored by that probability.
-    Rows in `explained` (stale labels the clock offset accounts for) are left to that finding and
-    out of the evidence: their true message is the one before.
+    Rows in `explained` (stale labels the clock offset accounts for) are not evidence: their
+    image shows the next message's state. They still carry this message's label, so a message
+    judged wrong is a finding on them too (beside their `led_lag` finding): its label is wrong
+    there for both reasons.
     """
     explained = explained or set()
     index = index.reset_index(drop=True)
@@ -503,8 +508,9 @@ def led_label_findings(
         p = aligned(predictions, index, f"led_{name}_prob")
         label = index[f"led_{name}"].to_numpy()
         stale = np.array([(int(r), name) in explained for r in rows], bool)
-        facing = lone & index[f"facing_{name}"].to_numpy(bool) & (label >= 0) & np.isfinite(p)
-        facing &= ~stale & (units >= 0)
+        covered = lone & index[f"facing_{name}"].to_numpy(bool) & (label >= 0) & np.isfinite(p)
+        covered &= units >= 0
+        facing = covered & ~stale
         use = facing & looks[:, k]
         positions = np.flatnonzero(facing)
         fit = label_error_posterior(
@@ -521,7 +527,7 @@ def led_label_findings(
             continue
         p_wrong = pd.Series(fit.p_wrong, index=fit.units)
         frames = pd.Series(fit.count, index=fit.units)
-        flagged = positions[np.isin(units[facing], fit.units[fit.flagged])]
+        flagged = np.flatnonzero(covered & np.isin(units, fit.units[fit.flagged]))
         for position, r in zip(flagged, records(index.iloc[flagged]), strict=True):
             unit = units[position]
             given = int(label[position])
@@ -529,6 +535,8 @@ def led_label_findings(
             n = int(frames[unit])
             sample = "held-out" if held[position] else "in-sample (the model trained on it)"
             here = "here" if looks[position, k] else "here, where it cannot make the LED out"
+            if stale[position]:
+                here = "here, within the clock offset of the next change (also led_lag)"
             findings.append(
                 row_finding(
                     r,

@@ -46,8 +46,8 @@ class AuditConfig:
     # beats this quantile of it on the out-of-view rows (0: every row)
     led_presence_quantile: float = 0.95
     # LED-label evidence: and where the model's heading is within this of the LED's azimuth
-    # [deg] (180: any)
-    led_max_angle_deg: float = 60.0
+    # [deg] (180: any; 90: where the pretext loss trains that LED's map at all, W_l > 0)
+    led_max_angle_deg: float = 90.0
     # LED-label evidence: and where the model's P argmax is within this many of the peer's radii
     # (its farthest LED, at the row's depth) of mocap's projection (inf: anywhere)
     led_max_offset_radii: float = 2.0
