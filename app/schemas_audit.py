@@ -93,12 +93,18 @@ class ExclusionRequest(BaseModel):
     min_score: float = Field(default=0.5, ge=0.0, le=1.0)
     kinds: list[str] = Field(default_factory=list, description="only these kinds (empty: all)")
     include_unsure: bool = False
+    per_led: bool = Field(
+        default=True,
+        description="an LED finding leaves out that LED's label only (false: the whole frame)",
+    )
 
 
 class ExclusionFile(BaseModel):
     id: str = Field(description="path relative to the runs folder, for --exclude RUNS/ID")
     name: str
-    rows: int
+    rows: int = Field(description="index rows with anything left out")
+    frames: int = Field(default=0, description="rows left out whole")
+    led_labels: int = Field(default=0, description="single LED labels left out")
     recordings: list[str]
     modified: str
     download_url: str

@@ -259,15 +259,19 @@ def dropouts_found(found: list, spans_s: tuple, t0_ns: int, robots: list[str]) -
 
 
 def split_errors(
-    checkpoint: Path, recording: Path, split: SplitConfig, device: torch.device
+    checkpoint: Path, recording: Path, split: SplitConfig | None, device: torch.device
 ) -> dict:
-    """Median E_uv / E_psi (95% CI) of a checkpoint on the test split of `recording`, and the
-    medians on the visible frames where obstacles hide at most 5% of the peer (`*_unhidden`, from
-    the renderer's truth beside the recording): "visible" is mocap's geometry, and a split whose
-    peer is mostly behind obstacles measures occlusion, not the labels (docs/audits.md)."""
+    """Median E_uv / E_psi (95% CI) of a checkpoint on the test split of `recording` (every frame
+    with `split` None), and the medians on the visible frames where obstacles hide at most 5% of
+    the peer (`*_unhidden`, from the renderer's truth beside the recording): "visible" is mocap's
+    geometry, and a split whose peer is mostly behind obstacles measures occlusion, not the
+    labels (docs/audits.md)."""
     ckpt = load_checkpoint(checkpoint)
     model, p_norm = load_model(ckpt, device)
-    data = DataConfig(recordings=(recording,), split=split)
+    if split is None:
+        data = DataConfig(test_recordings=(recording,))
+    else:
+        data = DataConfig(recordings=(recording,), split=split)
     with Recording.open(recording) as rec:
         frames = load_frames(
             [rec], data, "test", model.input_size, only_visible=False, progress=False
@@ -351,35 +355,44 @@ def audit_models(
 def finetuned_errors(
     args: argparse.Namespace,
     faulty: Path,
-    clean: Path,
+    evaluations: dict[str, tuple[Path, SplitConfig | None]],
     exclude: Path,
     setting: dict,
     out: Path,
     device: torch.device,
-) -> dict[str, dict]:
-    """(d) by fine-tuning: the start model, then per seed without / with the exclusion list, all
-    on the clean twin's test split (the fine-tunings train on the faulty recording's train split)."""
-    split = recipe(faulty, out, setting, args.seed).data.split
-    errors = {"start model": split_errors(args.init_from, clean, split, device)}
+) -> dict[str, dict[str, dict]]:
+    """(d) by fine-tuning: the start model, then per seed without / with the exclusion list, each
+    measured on every (recording, split) of `evaluations` (the fine-tunings train on the faulty
+    recording's train split)."""
+
+    def measure(checkpoint: Path) -> dict[str, dict]:
+        return {k: split_errors(checkpoint, rec, split, device) for k, (rec, split) in evaluations.items()}  # fmt: skip
+
+    errors = {"start model": measure(args.init_from)}
+    run_name = "excluded_frames" if args.whole_frames else "excluded"
     for seed in range(args.replicas):
         for label, listed in (("without", None), ("with exclusions", exclude)):
-            run = out / f"finetune_{'excluded' if listed else 'all'}_s{seed}"
+            run = out / f"finetune_{run_name if listed else 'all'}_s{seed}"
             config = recipe(
                 faulty, run, setting, seed, listed, args.init_from, args.finetune_epochs
             )
             t0 = time.perf_counter()
-            errors[f"{label}, seed {seed}"] = split_errors(trained(config), clean, split, device)
+            errors[f"{label}, seed {seed}"] = measure(trained(config))
             print(
                 f"(d) {label}, seed {seed}: {(time.perf_counter() - t0) / 60:.1f} min", flush=True
             )
     for label in ("without", "with exclusions"):
         runs = [v for k, v in errors.items() if k.startswith(label + ",")]
         errors[f"{label}, mean"] = {
-            key: float(np.mean([r[key] for r in runs]))
-            for key in runs[0]
-            if isinstance(runs[0][key], int | float)
+            where: {
+                key: float(np.mean([r[where][key] for r in runs]))
+                for key in runs[0][where]
+                if isinstance(runs[0][where][key], int | float)
+            }
+            for where in evaluations
         }
-    return errors
+    # Per evaluation: model -> summary.
+    return {where: {model: e[where] for model, e in errors.items()} for where in evaluations}
 
 
 def audit(path: Path, predictions: pd.DataFrame, config: AuditConfig) -> tuple:
@@ -453,8 +466,22 @@ def main() -> int:
         default=",".join(LABEL_KINDS),
         help="(d) excludes rows with findings of these kinds (comma-separated; '' = every kind)",
     )
+    parser.add_argument(
+        "--whole-frames",
+        action="store_true",
+        help="(d) the list leaves out the whole frame of an LED finding, not only that LED's label",
+    )
+    parser.add_argument(
+        "--eval-room-seed",
+        type=int,
+        default=None,
+        help="(d) also measures on every frame of the clean room of this seed (default: --seed "
+        "+ 1; -1: none)",
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/audit"))
     args = parser.parse_args()
+    if args.eval_room_seed is None:
+        args.eval_room_seed = args.seed + 1
     name = "quick" if args.quick else "cpu"
     setting = dict(SETTINGS[name])
     minutes = args.minutes or setting["minutes"]
@@ -513,34 +540,63 @@ def main() -> int:
 
     twin = clean_findings(clean_result.findings, truth)
     kinds = tuple(k for k in args.exclude_kinds.split(",") if k)
-    rule = ExclusionRule("score", 0.5, kinds=kinds)
-    rows = store.excluded_rows(faulty.name, rule)
+    rule = ExclusionRule("score", 0.5, kinds=kinds, per_led=not args.whole_frames)
+    entries = store.exclusion_entries(faulty.name, rule)
+    rows = sorted({row for row, _ in entries})
     report(name, minutes, args.folds, time.perf_counter() - started, leds, result, mocap, twin,
            notes)  # fmt: skip
 
     # (d) with and without the exclusion list
     exclude = write_exclusion_list(
-        out / "runs" / "exclude.csv", [(faulty.name, r) for r in rows], [rule.describe()]
+        out / "runs" / "exclude.csv",
+        [(faulty.name, r, led) for r, led in entries],
+        [rule.describe()],
     )
-    errors = {}
-    if args.oracle == 0 and not args.no_retrain and args.init_from is not None:
-        errors = finetuned_errors(args, faulty, clean, exclude, setting, out / "runs", device)
-    elif args.oracle == 0 and not args.no_retrain:
-        own = args.folds == 1 and not args.checkpoint and args.fold_init is None
-        without = checkpoints[0] if own else trained(base)
-        with_list = trained(recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude))
-        errors = {
-            "without": split_errors(without, clean, base.data.split, device),
-            "with exclusions": split_errors(with_list, clean, base.data.split, device),
-        }
+    errors: dict[str, dict[str, dict]] = {}
+    if args.oracle == 0 and not args.no_retrain:
+        evaluations = {"test split of the clean twin": (clean, base.data.split)}
+        if args.eval_room_seed >= 0:
+            # The twin's test split is two minutes of one room (most of its peers hidden on
+            # seed 11); every frame of another clean room measures the same models on ten times
+            # as many visible frames (docs/audits.md, step (d)).
+            room_cfg = synth_configs(
+                minutes, setting["size"], args.eval_room_seed, args.led_period
+            )[1]
+            room = (
+                out
+                / "data"
+                / f"clean_{minutes:g}min_seed{args.eval_room_seed}_led{args.led_period:g}s.mcap"
+            )
+            _generate((room_cfg, room))
+            evaluations[f"every frame of another clean room ({room.name})"] = (room, None)
+        if args.init_from is not None:
+            errors = finetuned_errors(
+                args, faulty, evaluations, exclude, setting, out / "runs", device
+            )
+        else:
+            own = args.folds == 1 and not args.checkpoint and args.fold_init is None
+            without = checkpoints[0] if own else trained(base)
+            with_list = trained(
+                recipe(faulty, out / "runs" / "excluded", setting, args.seed, exclude)
+            )
+            errors = {
+                where: {
+                    "without": split_errors(without, rec, split, device),
+                    "with exclusions": split_errors(with_list, rec, split, device),
+                }
+                for where, (rec, split) in evaluations.items()
+            }
     elapsed = time.perf_counter() - started
 
-    report_training(len(rows), errors, elapsed, rule.describe())
+    frames = sum(not led for _, led in entries)
+    listed = f"{frames} frames and {len(entries) - frames} LED labels of {len(rows)} rows"
+    report_training(listed, errors, elapsed, rule.describe())
     numbers = {
         "setting": name, "minutes": minutes, "folds": args.folds, "seconds": elapsed,
         "led": leds, "clock_offsets": result.summary.get("clock_offsets"), "mocap": mocap,
         "clean": twin, "faulty_counts": result.counts(),
-        "excluded_rows": len(rows), "errors": errors,
+        "excluded_rows": len(rows), "excluded_frames": frames,
+        "excluded_led_labels": len(entries) - frames, "errors": errors,
     }  # fmt: skip
     (out / "bench_audit.json").write_text(json.dumps(numbers, indent=2, default=str))
     return 0
@@ -580,12 +636,16 @@ def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> 
         print(f"note: {note}", flush=True)
 
 
-def report_training(n_excluded: int, errors: dict, elapsed: float, rule: str) -> None:
+def report_training(listed: str, errors: dict, elapsed: float, rule: str) -> None:
     if not errors:
-        print(f"\n(d) skipped; the exclusion list has {n_excluded} rows ({elapsed / 60:.1f} min)")
+        print(f"\n(d) skipped; the exclusion list has {listed} ({elapsed / 60:.1f} min)")
         return
-    print(f"\ntraining without / with the exclusion list ({n_excluded} rows: {rule}), "
-          "test split of the clean twin:")  # fmt: skip
+    for where, models in errors.items():
+        print(f"\ntraining without / with the exclusion list ({listed}: {rule}), {where}:")
+        report_errors(models)
+
+
+def report_errors(errors: dict) -> None:
     print(f"  {'model':<24} {'E_uv [px]':<24} {'E_psi [deg]':<24} LED AUC  "
           "E_uv / E_psi, peer <= 5% hidden")  # fmt: skip
     for label, s in errors.items():

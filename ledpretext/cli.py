@@ -66,8 +66,8 @@ def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> 
 
     Args:
         config: The training config.
-        exclude: Exclusion list of frames to leave out of training and validation (as
-            `ledpretext audit-export` writes it; same as --data.exclude).
+        exclude: Exclusion list of frames and LED labels to leave out of training and
+            validation (as `ledpretext audit-export` writes it; same as --data.exclude).
     """
     from ledpretext.data import read_exclusions
     from ledpretext.train import train as run_training
@@ -76,8 +76,12 @@ def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> 
         config.data.exclude = exclude
     if config.data.exclude is not None:
         listed = read_exclusions(config.data.exclude)
-        names = sorted({name for name, _ in listed})
-        print(f"exclusion list {config.data.exclude}: {len(listed)} rows of {', '.join(names)}")
+        names = sorted({name for name, _, _ in listed})
+        frames = sum(not led for _, _, led in listed)
+        print(
+            f"exclusion list {config.data.exclude}: {frames} frames and {len(listed) - frames} "
+            f"LED labels of {', '.join(names)}"
+        )
     best = run_training(config)
     print(f"best checkpoint: {best}")
 
@@ -124,29 +128,38 @@ def audit_export(
     min_score: float = 0.5,
     kinds: tuple[str, ...] = (),
     include_unsure: bool = False,
+    whole_frames: bool = False,
 ) -> None:
     """Write an exclusion list (for `ledpretext train --exclude`) from a recording's audit.
 
     Args:
         recording: The audited recording (a path or its file name).
-        out: The exclusion list to write (CSV: recording,row).
+        out: The exclusion list to write (CSV: recording,row,led; led empty for a frame).
         store: The SQLite store the audit wrote.
         mode: "reviewed": rows reviewed 'bad label'; "score": rows with a finding of the latest
             audit scoring at least MIN_SCORE, unless reviewed 'fine' (plus the reviewed-bad ones).
         min_score: Score bound of the "score" mode.
         kinds: Only findings of these kinds (default: all).
         include_unsure: Also rows reviewed 'unsure'.
+        whole_frames: Leave out the whole frame of an LED finding too (default: only that LED's
+            label; the frame still trains P, the heading and the other LEDs).
     """
     from ledpretext.audit import AuditStore, ExclusionRule, write_exclusion_list
     from ledpretext.errors import ConfigError
 
     if not Path(store).is_file():
         raise ConfigError(f"no audit store at {store}: run `ledpretext audit` first", "store")
-    rule = ExclusionRule(mode, min_score, kinds, include_unsure)
+    rule = ExclusionRule(mode, min_score, kinds, include_unsure, per_led=not whole_frames)
     name = Path(recording).name
-    rows = AuditStore(store).excluded_rows(name, rule)
-    write_exclusion_list(out, [(name, r) for r in rows], [f"{name}: {rule.describe()}"])
-    print(f"wrote {out}: {len(rows)} rows of {name} ({rule.describe()})")
+    entries = AuditStore(store).exclusion_entries(name, rule)
+    write_exclusion_list(
+        out, [(name, r, led) for r, led in entries], [f"{name}: {rule.describe()}"]
+    )
+    frames = sum(not led for _, led in entries)
+    print(
+        f"wrote {out}: {frames} frames and {len(entries) - frames} LED labels of {name} "
+        f"({rule.describe()})"
+    )
 
 
 @dataclass

@@ -147,11 +147,16 @@ def _same(a: Path, b: Path) -> bool:
     return Path(a).resolve() == Path(b).resolve()
 
 
-def read_exclusions(path: Path | None) -> set[tuple[str, int]]:
-    """Frames to exclude, as (recording file name, row) pairs."""
+def read_exclusions(path: Path | None) -> set[tuple[str, int, str]]:
+    """Entries of an exclusion list: (recording file name, row, LED), LED "" for a whole frame.
+
+    Lines are `recording,row` (a whole frame) or `recording,row,led` (`ledpretext.audit.
+    exclusions` writes them); the LED column empty means the whole frame, an LED name only that
+    LED's label.
+    """
     if path is None:
         return set()
-    out: set[tuple[str, int]] = set()
+    out: set[tuple[str, int, str]] = set()
     try:
         lines = Path(path).read_text().splitlines()
     except OSError as exc:
@@ -162,36 +167,74 @@ def read_exclusions(path: Path | None) -> set[tuple[str, int]]:
         line = line.strip()
         if not line or line.startswith("#") or line.startswith("recording,"):
             continue
-        name, _, row = line.rpartition(",")
-        try:
-            out.add((Path(name).name, int(row)))
-        except ValueError as exc:
+        entry = _exclusion_entry(line)
+        if entry is None:
             raise ConfigError(
-                f"line {number} of {path} is not 'recording,row': {line!r}", field="data.exclude"
-            ) from exc
+                f"line {number} of {path} is not 'recording,row' or 'recording,row,led': {line!r}",
+                field="data.exclude",
+            )
+        out.add(entry)
     return out
 
 
-def excluded_rows(recordings: Sequence[Recording], path: Path | None) -> dict[str, np.ndarray]:
-    """Per recording file name, the rows an exclusion list leaves out (checked against them).
+def _exclusion_entry(line: str) -> tuple[str, int, str] | None:
+    name, _, row = line.rpartition(",")
+    if name and _is_int(row):
+        return Path(name).name, int(row), ""
+    parts = line.rsplit(",", 2)
+    if len(parts) == 3 and parts[0] and _is_int(parts[1]):
+        return Path(parts[0]).name, int(parts[1]), parts[2].strip()
+    return None
 
-    A list that names none of the recordings, or rows past a recording's end, is a mistake (an
-    export of another recording, or of an older version of it) and raises ConfigError.
+
+def _is_int(text: str) -> bool:
+    try:
+        int(text)
+    except ValueError:
+        return False
+    return True
+
+
+@dataclass(frozen=True)
+class Exclusions:
+    """What an exclusion list leaves out of training, per recording file name."""
+
+    frames: dict[str, np.ndarray]  # rows left out whole
+    labels: dict[str, dict[str, np.ndarray]]  # LED name -> rows whose label of it is unknown
+
+
+def load_exclusions(
+    recordings: Sequence[Recording], path: Path | None, led_names: Sequence[str] = ()
+) -> Exclusions:
+    """The exclusion list at `path`, checked against the recordings and their LED names.
+
+    A list that names none of the recordings, rows past a recording's end (an export of another
+    recording, or of an older version of it) or an LED the recordings do not have is a mistake
+    and raises ConfigError.
     """
     if path is None:
-        return {}
+        return Exclusions({}, {})
     listed = read_exclusions(path)
     sizes = {Path(rec.path).name: len(rec.index) for rec in recordings}
-    names = sorted({name for name, _ in listed})
+    names = sorted({name for name, _, _ in listed})
     if listed and not set(names) & set(sizes):
         raise ConfigError(
             f"exclusion list {path} names {', '.join(names)}, none of the recordings "
             f"({', '.join(sorted(sizes))})",
             field="data.exclude",
         )
-    out: dict[str, np.ndarray] = {}
+    unknown = sorted({led for _, _, led in listed if led and led not in led_names})
+    if unknown:
+        raise ConfigError(
+            f"exclusion list {path} names LED {', '.join(unknown)}; the recordings' LEDs are "
+            f"{', '.join(led_names)}",
+            field="data.exclude",
+        )
+    frames: dict[str, np.ndarray] = {}
+    labels: dict[str, dict[str, np.ndarray]] = {}
     for name in sizes:
-        rows = np.array(sorted(r for n, r in listed if n == name), np.int64)
+        mine = [(row, led) for n, row, led in listed if n == name]
+        rows = np.array(sorted(row for row, _ in mine), np.int64)
         if len(rows) and (rows[0] < 0 or rows[-1] >= sizes[name]):
             bad = rows[0] if rows[0] < 0 else rows[-1]
             raise ConfigError(
@@ -199,8 +242,12 @@ def excluded_rows(recordings: Sequence[Recording], path: Path | None) -> dict[st
                 f"{sizes[name] - 1}",
                 field="data.exclude",
             )
-        out[name] = rows
-    return out
+        frames[name] = np.array(sorted(row for row, led in mine if not led), np.int64)
+        labels[name] = {
+            led: np.array(sorted(row for row, k in mine if k == led), np.int64)
+            for led in sorted({k for _, k in mine if k})
+        }
+    return Exclusions(frames, labels)
 
 
 @dataclass
@@ -274,8 +321,9 @@ def split_rows(
 ) -> list[tuple[Recording, pd.DataFrame]]:
     """Per recording, the index rows of one split that `load_frames` decodes (nothing decoded)."""
     # Reviewed-bad labels would also steer model selection, so validation leaves them out too;
-    # the test split is the measurement and keeps every frame.
-    excluded = excluded_rows(recordings, config.exclude) if split != "test" else {}
+    # the test split is the measurement and keeps every frame and label.
+    names = led_layout(recordings).led_names if config.exclude is not None else ()
+    excluded = load_exclusions(recordings, config.exclude if split != "test" else None, names)
     only_visible = config.only_visible if only_visible is None else only_visible
     tables = []
     for rec in recordings:
@@ -283,10 +331,14 @@ def split_rows(
         keep = table["split"] == split
         if only_visible:
             keep &= table["visible"]
-        rows = excluded.get(Path(rec.path).name)
+        name = Path(rec.path).name
+        rows = excluded.frames.get(name)
         if rows is not None:
             keep &= ~table["row"].isin(rows)
         part = table[keep].copy()
+        for led, masked in excluded.labels.get(name, {}).items():
+            # An unknown label (-1) is what the losses already mask.
+            part.loc[part["row"].isin(masked), f"led_{led}"] = -1
         part["recording"] = str(rec.path)
         part["image_width"] = part["camera"].map(lambda c, r=rec: r.cameras[c].width)
         part["image_height"] = part["camera"].map(lambda c, r=rec: r.cameras[c].height)

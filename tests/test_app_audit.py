@@ -222,8 +222,13 @@ def test_exclusion_lists_are_written_listed_and_downloaded(client, site) -> None
     export = r.json()
     assert export["id"] == "exclusions/tiny-reviewed.csv" and export["recordings"] == ["tiny.mcap"]
     listed = read_exclusions(site.runs / export["id"])
-    assert listed == {("tiny.mcap", f["row"]) for f in bad}
-    assert export["rows"] == len(listed)
+    led_kinds = ("led_label", "led_lag")
+    expected = {("tiny.mcap", f["row"], f["subject"] if f["kind"] in led_kinds else "")
+                for f in bad}  # fmt: skip
+    frames = {(n, r) for n, r, led in expected if not led}
+    assert listed == {e for e in expected if not e[2] or e[:2] not in frames}
+    assert export["rows"] == len({(n, r) for n, r, _ in listed})
+    assert export["frames"] + export["led_labels"] == len(listed)
     by_score = client.post(
         "/api/audit/exclusions",
         json={

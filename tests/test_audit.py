@@ -772,6 +772,11 @@ def test_store_runs_findings_reviews_and_exclusions(tmp_path: Path) -> None:
     assert again["bf wrong"].verdict == "bad_label" and again["tl unsure"].verdict == "fine"
     assert store.excluded_rows("a.mcap", ExclusionRule("reviewed")) == [3, 5]
     assert store.excluded_rows("a.mcap", ExclusionRule("reviewed", kinds=("led_label",))) == [3]
+    # An LED finding leaves out that LED's label, a mocap finding the frame.
+    assert store.exclusion_entries("a.mcap", ExclusionRule("reviewed")) == [(3, "bf"), (5, "")]
+    whole = ExclusionRule("reviewed", per_led=False)
+    assert store.exclusion_entries("a.mcap", whole) == [(3, ""), (5, "")]
+    assert "LED findings as that LED's label" in ExclusionRule().describe()
     # By score: 0.9 and 0.7 pass 0.5; the 'fine' one (0.4) would not pass anyway.
     assert store.excluded_rows("a.mcap", ExclusionRule("score", 0.5)) == [3, 5]
     store.review([again["gap"].id], None)  # cleared
@@ -822,12 +827,21 @@ def test_heading_ensemble_is_the_circular_mean_across_the_seam() -> None:
 
 
 def test_exclusion_list_round_trips_through_the_training_reader(tmp_path: Path) -> None:
-    text = format_exclusion_list([("/data/a.mcap", 5), ("a.mcap", 3), ("a.mcap", 5)], ["why"])
-    assert text.splitlines() == ["# why", "recording,row", "a.mcap,3", "a.mcap,5"]
-    path = write_exclusion_list(tmp_path / "sub" / "ex.csv", [("a.mcap", 7)], ["one", "two"])
-    assert read_exclusions(path) == {("a.mcap", 7)}
+    entries = [("/data/a.mcap", 5), ("a.mcap", 3), ("a.mcap", 5, ""), ("a.mcap", 5, "tl"),
+               ("a.mcap", 6, "tl"), ("a.mcap", 6, "bf")]  # fmt: skip
+    text = format_exclusion_list(entries, ["why"])
+    # Row 5's whole frame is listed, so its LED entry is redundant.
+    assert text.splitlines() == [
+        "# why", "recording,row,led", "a.mcap,3,", "a.mcap,5,", "a.mcap,6,bf", "a.mcap,6,tl"
+    ]  # fmt: skip
+    path = write_exclusion_list(tmp_path / "sub" / "ex.csv", entries, ["one", "two"])
+    assert read_exclusions(path) == {
+        ("a.mcap", 3, ""), ("a.mcap", 5, ""), ("a.mcap", 6, "bf"), ("a.mcap", 6, "tl")
+    }  # fmt: skip
     with pytest.raises(ValueError, match="cannot be written"):
         format_exclusion_list([("a,b.mcap", 1)])
+    with pytest.raises(ValueError, match="cannot be written"):
+        format_exclusion_list([("a.mcap", 1, "t,l")])
 
 
 def test_model_assignment_prefers_held_out_models() -> None:
@@ -873,11 +887,11 @@ def test_cli_audit_then_export_then_train_takes_the_list(
     assert (
         main(["audit-export", str(written.path), "--out", str(listed), "--store", str(store)]) == 0
     )
-    assert read_exclusions(listed) == {("cli.mcap", page.findings[0].row)}
+    assert read_exclusions(listed) == {("cli.mcap", page.findings[0].row, "")}  # a whole frame
     by_score = tmp_path / "by_score.csv"
     args = ["audit-export", "cli.mcap", "--out", str(by_score), "--store", str(store)]
     assert main([*args, "--mode", "score", "--min-score", "0"]) == 0
-    assert {r for _, r in read_exclusions(by_score)} == {f.row for f in page.findings}
+    assert {r for _, r, _ in read_exclusions(by_score)} == {f.row for f in page.findings}
     assert main([*args, "--store", str(tmp_path / "none.sqlite")]) == 2
 
     seen = {}

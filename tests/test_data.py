@@ -59,10 +59,45 @@ def test_only_some_splits_allowed() -> None:
 def test_exclusion_list_parsing(tmp_path: Path) -> None:
     path = tmp_path / "exclude.csv"
     path.write_text("recording,row\n# reviewed bad\n/data/a.mcap,3\nb.mcap,10\n")
-    assert read_exclusions(path) == {("a.mcap", 3), ("b.mcap", 10)}
-    path.write_text("a.mcap,three\n")
-    with pytest.raises(ConfigError, match="line 1"):
-        read_exclusions(path)
+    assert read_exclusions(path) == {("a.mcap", 3, ""), ("b.mcap", 10, "")}
+    path.write_text("recording,row,led\na.mcap,3,\na.mcap,4,tl\n")
+    assert read_exclusions(path) == {("a.mcap", 3, ""), ("a.mcap", 4, "tl")}
+    for bad in ("a.mcap,three\n", "a.mcap,x,tl\n", ",4,tl\n"):
+        path.write_text(bad)
+        with pytest.raises(ConfigError, match="line 1"):
+            read_exclusions(path)
+
+
+def test_an_led_entry_hides_that_label_and_keeps_the_frame(recording_factory) -> None:
+    from ledpretext.data import load_frames
+    from ledpretext.recording import Recording
+
+    written = recording_factory(duration_s=12.0)
+    rec = Recording.open(written.path)
+    config = DataConfig(
+        recordings=(written.path,),
+        split=SplitConfig(block_s=3.0, val_share=0.25, test_share=0.25, guard_s=0.0),
+        only_visible=False,
+    )
+    before = {s: load_frames([rec], config, s, (32, 18), progress=False) for s in ("train", "test")}
+    names = rec.led_names
+    train_rows = before["train"].table["row"].to_numpy()
+    test_row = int(before["test"].table["row"].iloc[0])
+    hidden = {(int(train_rows[0]), names[0]), (int(train_rows[1]), names[-1]), (test_row, names[0])}
+    path = written.path.parent / "labels.csv"
+    path.write_text(
+        "recording,row,led\n" + "".join(f"{written.path.name},{r},{k}\n" for r, k in hidden)
+    )
+    config.exclude = path
+    for split, old in before.items():
+        new = load_frames([rec], config, split, (32, 18), progress=False)
+        assert new.table["row"].tolist() == old.table["row"].tolist(), split  # frames kept
+        expected = old.led_mask.clone()
+        if split == "train":
+            expected[0, 0] = expected[1, len(names) - 1] = False
+        assert (new.led_mask == expected).all(), split  # the test split keeps its labels
+        assert (new.leds == old.leds)[new.led_mask].all()
+    rec.close()
 
 
 def test_config_round_trip_and_named_errors(tmp_path: Path) -> None:
@@ -112,6 +147,9 @@ def test_an_exclusion_list_leaves_rows_out_of_train_and_val_only(recording_facto
         expected = kept if split == "test" else kept - set(dropped)
         assert left == expected, split
         assert len(frames.images) == len(left)
+    path.write_text(f"{written.path.name},1,nope\n")
+    with pytest.raises(ConfigError, match="names LED nope"):
+        load_frames([rec], config, "train", (32, 18), progress=False)
     path.write_text("other.mcap,1\n")
     with pytest.raises(ConfigError, match="none of the recordings"):
         load_frames([rec], config, "train", (32, 18), progress=False)

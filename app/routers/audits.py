@@ -226,8 +226,10 @@ def _exclusion_file(services: Services, file_id: str) -> ExclusionFile:
     return ExclusionFile(
         id=file_id,
         name=path.name,
-        rows=len(entries),
-        recordings=sorted({name for name, _ in entries}),
+        rows=len({(name, row) for name, row, _ in entries}),
+        frames=sum(not led for _, _, led in entries),
+        led_labels=sum(bool(led) for _, _, led in entries),
+        recordings=sorted({name for name, _, _ in entries}),
         modified=stamp.isoformat(timespec="seconds").replace("+00:00", "Z"),
         download_url=f"/api/audit/exclusions/download?id={file_id}",
     )
@@ -245,20 +247,24 @@ def export_exclusions(services: ServicesDep, request: ExclusionRequest) -> Exclu
     """Write the exclusion list of a recording's reviews (or findings above a score)."""
     path = services.catalog.recording_path(request.recording)
     rule = ExclusionRule(
-        request.mode, request.min_score, tuple(request.kinds), request.include_unsure
+        request.mode,
+        request.min_score,
+        tuple(request.kinds),
+        request.include_unsure,
+        per_led=request.per_led,
     )
     try:
         rule.validate()
     except ConfigError as exc:
         raise bad_request(str(exc)) from None
     store = audit_store(services)
-    rows = store.excluded_rows(path.name, rule) if store.path.is_file() else []
+    entries = store.exclusion_entries(path.name, rule) if store.path.is_file() else []
     suffix = "reviewed" if rule.mode == "reviewed" else f"score{rule.min_score:.2f}"
     name = f"{path.stem}-{suffix}.csv"
     file_id = f"{EXCLUSIONS}/{name}"
     write_exclusion_list(
         services.settings.runs_dir / file_id,
-        [(path.name, r) for r in rows],
+        [(path.name, r, led) for r, led in entries],
         [f"{path.name}: {rule.describe()}", "use with: ledpretext train --exclude FILE"],
     )
     return ExclusionExport(**_exclusion_file(services, file_id).model_dump(), rule=rule.describe())

@@ -76,7 +76,10 @@ def trained_rows(ckpt: Checkpoint, rec: Recording) -> TrainedRows:
         except ConfigError:
             note += f"; its exclusion list {data.exclude} is not readable here (ignored)"
         else:
-            rows = np.array([row for rec_name, row in excluded if rec_name == name], np.int64)
+            # An LED entry only hid one label: the model still trained on the frame.
+            rows = np.array(
+                [row for rec_name, row, led in excluded if rec_name == name and not led], np.int64
+            )
             rows = rows[(rows >= 0) & (rows < n)]
             mask[rows] = False
             note += f"; {len(rows)} rows left out by its exclusion list"

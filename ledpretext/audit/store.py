@@ -21,7 +21,7 @@ from typing import Any, Literal
 
 import numpy as np
 
-from ledpretext.audit.findings import KINDS, Finding
+from ledpretext.audit.findings import KINDS, LED_LABEL, LED_LAG, Finding
 from ledpretext.errors import ConfigError
 
 Verdict = Literal["bad_label", "fine", "unsure"]
@@ -71,6 +71,9 @@ CREATE TABLE IF NOT EXISTS audit_review (
 """
 
 # A finding joined with its review (row -1 and '' stand for "none" in review keys).
+# Findings about one LED's label (their subject is the LED): `per_led` exclusions.
+LED_KINDS = (LED_LABEL, LED_LAG)
+
 _JOINED = """
 SELECT f.*, r.verdict AS verdict, r.reviewed_at AS reviewed_at
 FROM audit_finding AS f
@@ -127,20 +130,27 @@ class ExclusionRule:
 
     "reviewed": rows a reviewer marked "bad label" (and "unsure" with include_unsure), from every
     review of the recording. "score": rows with a finding of the latest run scoring at least
-    min_score, except those reviewed "fine", plus the reviewed-bad ones.
+    min_score, except those reviewed "fine", plus the reviewed-bad ones. With `per_led`, a
+    finding about one LED's label (`led_label`, `led_lag`) takes out that label only, not the
+    frame: the frame's image, position and other LEDs are still right.
     """
 
     mode: Literal["reviewed", "score"] = "reviewed"
     min_score: float = 0.5
     kinds: tuple[str, ...] = ()  # only findings of these kinds (empty: all)
     include_unsure: bool = False
+    per_led: bool = True
 
     def describe(self) -> str:
         kinds = f" of kinds {', '.join(self.kinds)}" if self.kinds else ""
+        labels = "; LED findings as that LED's label" if self.per_led else ""
         if self.mode == "reviewed":
             also = " or 'unsure'" if self.include_unsure else ""
-            return f"rows reviewed 'bad label'{also}{kinds}"
-        return f"rows with a finding{kinds} scoring >= {self.min_score:g}, unless reviewed 'fine'"
+            return f"rows reviewed 'bad label'{also}{kinds}{labels}"
+        return (
+            f"rows with a finding{kinds} scoring >= {self.min_score:g}, unless reviewed "
+            f"'fine'{labels}"
+        )
 
     def validate(self) -> None:
         if self.mode not in ("reviewed", "score"):
@@ -379,25 +389,29 @@ class AuditStore:
     # --- exclusions ---
 
     def excluded_rows(self, recording: str, rule: ExclusionRule) -> list[int]:
-        """Index rows of one recording (file name) that `rule` leaves out of training."""
+        """Index rows of one recording (file name) with anything `rule` leaves out."""
+        return sorted({row for row, _ in self.exclusion_entries(recording, rule)})
+
+    def exclusion_entries(self, recording: str, rule: ExclusionRule) -> list[tuple[int, str]]:
+        """(row, LED) pairs `rule` leaves out of one recording (file name): LED "" for the whole
+        frame, an LED name for that LED's label only (`rule.per_led`)."""
         rule.validate()
         kinds = list(rule.kinds)
         kind_clause = f" AND kind IN ({', '.join('?' * len(kinds))})" if kinds else ""
         bad = ["bad_label", "unsure"] if rule.include_unsure else ["bad_label"]
         with self.connect() as conn:
-            reviewed = conn.execute(
-                "SELECT DISTINCT row FROM audit_review WHERE recording = ? AND row >= 0 "
-                f"AND verdict IN ({', '.join('?' * len(bad))})" + kind_clause,
+            hits = conn.execute(
+                "SELECT DISTINCT row, kind, subject FROM audit_review WHERE recording = ? "
+                f"AND row >= 0 AND verdict IN ({', '.join('?' * len(bad))})" + kind_clause,
                 [recording, *bad, *kinds],
             ).fetchall()
-            rows = {int(r["row"]) for r in reviewed}
             if rule.mode == "score":
                 latest = conn.execute(
                     "SELECT MAX(id) FROM audit_run WHERE recording = ?", (recording,)
                 ).fetchone()[0]
                 if latest is not None:
-                    scored = conn.execute(
-                        "SELECT DISTINCT row FROM ("
+                    hits += conn.execute(
+                        "SELECT DISTINCT row, kind, subject FROM ("
                         + _JOINED
                         + " WHERE f.run_id = ? AND f.row IS NOT NULL AND f.score >= ? "
                         "AND (r.verdict IS NULL OR r.verdict != 'fine')"
@@ -405,8 +419,12 @@ class AuditStore:
                         + ")",
                         [latest, rule.min_score, *kinds],
                     ).fetchall()
-                    rows |= {int(r["row"]) for r in scored}
-        return sorted(rows)
+        entries = set()
+        for hit in hits:
+            label = rule.per_led and hit["kind"] in LED_KINDS
+            entries.add((int(hit["row"]), str(hit["subject"]) if label else ""))
+        frames = {row for row, led in entries if not led}
+        return sorted(e for e in entries if not e[1] or e[0] not in frames)
 
 
 def _run(row: sqlite3.Row) -> RunRecord:

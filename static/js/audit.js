@@ -217,7 +217,7 @@ async function exportList() {
       kinds: exportKind.value ? [exportKind.value] : [],
       include_unsure: $("audit-export-unsure").checked,
     });
-    out.innerHTML = `wrote <span class="mono">RUNS/${escape(result.id)}</span>: ${result.rows} rows (${escape(result.rule)}) · ` +
+    out.innerHTML = `wrote <span class="mono">RUNS/${escape(result.id)}</span>: ${result.rows} rows: ${result.frames} whole frames, ${result.led_labels} LED labels (${escape(result.rule)}) · ` +
       `<a id="audit-export-link" href="${result.download_url}" download>download</a><br>` +
       `train with <span class="mono">ledpretext train --exclude RUNS/${escape(result.id)} …</span>`;
     out.dataset.rows = String(result.rows);
