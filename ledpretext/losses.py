@@ -20,6 +20,7 @@ from ledpretext.readout import PNorm, Stride, normalize_p, stride_pair
 
 Clamp = Literal["relu", "shifted"]
 HeadingWeight = Literal["pred", "detached", "target"]
+MaskedLabels = Literal["impute", "drop"]
 Parts = dict[str, Tensor]
 
 # Added to every clamped LED weight before normalizing over LEDs. It keeps W defined where every
@@ -86,12 +87,17 @@ def pretext_loss(
     mil_sharpness: float = 4.0,
     sample_weight: Tensor | None = None,
     led_names: Sequence[str] | None = None,
+    masked: MaskedLabels = "drop",
 ) -> tuple[Tensor, Parts]:
     """The paper's loss L = (1/n) sum_l mapsum(BCE(L_l, y_l) * P_n * W_l), averaged over the batch.
 
-    - `led_labels` (B, n) in {0, 1}; `led_mask` (B, n) bool, False for unknown labels: their terms
-      are dropped (not renormalized: the model cannot see which labels are missing, and the 1/n
-      keeps per-LED terms comparable across batches). Masked labels may hold NaN.
+    - `led_labels` (B, n) in {0, 1}; `led_mask` (B, n) bool, False for unknown labels (masked
+      labels may hold NaN). With `masked="drop"` (default) its term is 0, so a cell whose Psi
+      points at the unknown LED has the lowest loss: Psi and P are pulled toward it, frame by
+      frame. With `"impute"` its BCE is, per cell, the mean BCE of the frame's known labels
+      there, without gradient: its LED map learns nothing and in W it weighs like an average
+      LED. Step (d) of docs/audits.md measured both on fine-tunings with an exclusion list: no
+      difference beyond the seeds' spread. A frame without any known label adds nothing.
     - BCE is computed from the logits (stable where sigmoid saturates).
     - P_n from `normalize_p(p_norm)`; W from `led_weights(clamp)`. Both carry gradients: the model
       lowers the loss by putting P_n where the LEDs are predictable and Psi where the LEDs it
@@ -141,7 +147,17 @@ def pretext_loss(
     W = led_weights(out[SIN], out[COS], azimuths, clamp)
     if heading_mix < 1.0:
         W = heading_mix * W + (1.0 - heading_mix) / n
-    per_led = (bce * p_n[:, None] * W).sum(dim=(2, 3)) * mask / n  # (B, n)
+    if masked == "impute":
+        known4 = mask[:, :, None, None].to(bce.dtype)
+        count = known4.sum(dim=1)  # (B, 1, 1): known labels per frame
+        mean_known = ((bce * known4).sum(dim=1) / count.clamp_min(1.0)).detach()  # (B, h, w)
+        filled = torch.where(known4.bool(), bce, mean_known[:, None])
+        any_known = mask.any(dim=1, keepdim=True).to(bce.dtype)  # (B, 1)
+        per_led = (filled * p_n[:, None] * W).sum(dim=(2, 3)) * any_known / n  # (B, n)
+    elif masked == "drop":
+        per_led = (bce * p_n[:, None] * W).sum(dim=(2, 3)) * mask / n  # (B, n)
+    else:
+        raise ValueError(f"masked must be 'impute' or 'drop', got {masked!r}")
 
     weight = torch.ones(B).to(led_logit) if sample_weight is None else sample_weight.to(led_logit)
     weight = weight / weight.sum().clamp_min(1e-12)

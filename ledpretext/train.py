@@ -73,6 +73,11 @@ class LossConfig:
     # holds the pretext at chance).
     flip_consistency: float = 0.0
     flip_start_epochs: float = 0.0
+    # Pretext terms of unknown LED labels (an exclusion list's LED entries, gaps in the LED
+    # stream): "drop" them (a zero term, which pulls Psi and P toward the unknown LED), or
+    # "impute" the frame's mean known-label BCE per cell (no gradient; losses.pretext_loss).
+    # Measured in step (d) of docs/audits.md: no better, so the paper's masking stays.
+    masked_labels: Literal["drop", "impute"] = "drop"
 
 
 def heading_mix(config: LossConfig, epoch: float) -> float:
@@ -228,6 +233,7 @@ def compute_loss(
             led_mil=config.led_mil,
             mil_sharpness=config.mil_sharpness,
             led_names=led_names,
+            masked=config.masked_labels,
         )
     return upperbound_loss(
         out,

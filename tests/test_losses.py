@@ -418,3 +418,45 @@ def test_flip_consistency_penalizes_a_peak_beside_the_robot_in_image_space() -> 
     at_in_mirror[0, 0, 3] = 20.0
     _, parts = flip_consistency(out_for(at), out_for(at_in_mirror))
     assert parts["flip_p"].item() == pytest.approx(0.0, abs=1e-6)
+
+
+def test_an_unknown_label_does_not_pull_the_heading_toward_its_led() -> None:
+    # Every LED read equally well; LED 1's label unknown. Dropping its term leaves a zero-loss
+    # direction: the heading that minimizes the loss is that LED's azimuth. Imputing the frame's
+    # mean known BCE there leaves no direction better than another.
+    psis = torch.deg2rad(torch.arange(-180.0, 180.0, 1.0))
+    k = psis.numel()
+    out = ModelOutput(
+        p_logit=torch.zeros(k, 1, 1),
+        p=torch.full((k, 1, 1), 0.5),
+        sin=torch.sin(psis)[:, None, None] * 0.8,
+        cos=torch.cos(psis)[:, None, None] * 0.8,
+        led_logit=torch.full((k, 4, 1, 1), 3.0),
+        led=torch.sigmoid(torch.full((k, 4, 1, 1), 3.0)),
+    )
+    labels = torch.ones(1, 4)
+    mask = torch.tensor([[True, False, True, True]])
+
+    def losses(masked: str) -> torch.Tensor:
+        return torch.stack([
+            pretext_loss(out.select(slice(i, i + 1)), labels, mask, AZ, masked=masked)[0]
+            for i in range(k)
+        ])  # fmt: skip
+
+    dropped, imputed = losses("drop"), losses("impute")
+    best = math.degrees(psis[int(dropped.argmin())].item())
+    assert abs(math.remainder(best - math.degrees(AZ[1]), 360.0)) < 1.0
+    assert dropped.max() - dropped.min() > 0.01
+    assert (imputed.max() - imputed.min()).item() < 1e-6
+    # With every label known the two agree; an unknown label's map gets no gradient.
+    everything = torch.ones(1, 4, dtype=torch.bool)
+    one = out.select(slice(0, 1))
+    assert pretext_loss(one, labels, everything, AZ)[0].item() == pytest.approx(
+        pretext_loss(one, labels, everything, AZ, masked="impute")[0].item()
+    )
+    leaf = torch.full((1, 4, 1, 1), 3.0, requires_grad=True)
+    one = dataclasses.replace(one, led_logit=leaf, led=torch.sigmoid(leaf))
+    pretext_loss(one, labels, mask, AZ, masked="impute")[0].backward()
+    assert leaf.grad[0, 1].abs().item() == 0.0 and leaf.grad[0, 0].abs().item() > 0
+    with pytest.raises(ValueError, match="masked"):
+        pretext_loss(one, labels, mask, AZ, masked="zero")  # type: ignore[arg-type]
