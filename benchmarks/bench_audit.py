@@ -21,10 +21,11 @@ leaving their findings out of training help?
     (and the recall on those the image shows: a hidden LED's label cannot be judged from images),
     the clock offset against the injected one, the mocap dropouts found, and the findings on the
     clean twin (same predictions, since the frames are the same: every finding there is false)
-(d) trains again with the exported exclusion list (rows with a finding of the label kinds,
-    `--exclude-kinds`, scoring >= 0.5) and prints
-    E_uv / E_psi of both models on the test split of the clean twin, side by side (`--no-retrain`
-    skips it); `--init-from CKPT` fine-tunes that model on the faulty recording instead of training
+(d) trains again with the exported exclusion list (findings of the label kinds, `--exclude-kinds`,
+    scoring >= 0.5; an LED finding as that LED's label, `--whole-frames` as its frame) and prints
+    E_uv / E_psi of both models on the test split of the clean twin and on every frame of another
+    clean room (`--eval-room-seed`, default --seed + 1), side by side (`--no-retrain` skips it);
+    `--init-from CKPT` fine-tunes that model on the faulty recording instead of training
     from scratch (with and without the list, `--replicas` seeds each), and prints the starting
     model's errors too
 
