@@ -68,17 +68,23 @@ def test_exclusion_list_parsing(tmp_path: Path) -> None:
             read_exclusions(path)
 
 
-def test_an_led_entry_hides_that_label_and_keeps_the_frame(recording_factory) -> None:
-    from ledpretext.data import load_frames
+def _blocked_recording(recording_factory):
+    """A 12-s recording opened, with a data config of 3-s blocks in all three splits."""
     from ledpretext.recording import Recording
 
     written = recording_factory(duration_s=12.0)
-    rec = Recording.open(written.path)
     config = DataConfig(
         recordings=(written.path,),
         split=SplitConfig(block_s=3.0, val_share=0.25, test_share=0.25, guard_s=0.0),
         only_visible=False,
     )
+    return written, Recording.open(written.path), config
+
+
+def test_an_led_entry_hides_that_label_and_keeps_the_frame(recording_factory) -> None:
+    from ledpretext.data import load_frames
+
+    written, rec, config = _blocked_recording(recording_factory)
     before = {s: load_frames([rec], config, s, (32, 18), progress=False) for s in ("train", "test")}
     names = rec.led_names
     train_rows = before["train"].table["row"].to_numpy()
@@ -122,15 +128,8 @@ def test_data_config_validation_names_the_field(tmp_path: Path) -> None:
 
 def test_an_exclusion_list_leaves_rows_out_of_train_and_val_only(recording_factory) -> None:
     from ledpretext.data import load_frames
-    from ledpretext.recording import Recording
 
-    written = recording_factory(duration_s=12.0)
-    rec = Recording.open(written.path)
-    config = DataConfig(
-        recordings=(written.path,),
-        split=SplitConfig(block_s=3.0, val_share=0.25, test_share=0.25, guard_s=0.0),
-        only_visible=False,
-    )
+    written, rec, config = _blocked_recording(recording_factory)
     whole = {
         s: load_frames([rec], config, s, (32, 18), progress=False) for s in ("train", "val", "test")
     }
