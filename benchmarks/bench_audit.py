@@ -27,7 +27,8 @@ leaving their findings out of training help?
     clean room (`--eval-room-seed`, default --seed + 1), side by side (`--no-retrain` skips it);
     `--init-from CKPT` fine-tunes that model on the faulty recording instead of training
     from scratch (with and without the list, `--replicas` seeds each), and prints the starting
-    model's errors too
+    model's errors too; `--clean-control` also fine-tunes on the clean twin (the same frames,
+    every label right): the most any list could gain
 
 `--oracle SPREAD` skips (b) and (d): the predictions are the renderer's truth plus noise (LED
 logits +-2.5 with Gaussian noise of that std, presence from the peer's drawn pixels, positions
@@ -356,6 +357,7 @@ def audit_models(
 def finetuned_errors(
     args: argparse.Namespace,
     faulty: Path,
+    clean: Path,
     evaluations: dict[str, tuple[Path, SplitConfig | None]],
     exclude: Path,
     setting: dict,
@@ -364,25 +366,29 @@ def finetuned_errors(
 ) -> dict[str, dict[str, dict]]:
     """(d) by fine-tuning: the start model, then per seed without / with the exclusion list, each
     measured on every (recording, split) of `evaluations` (the fine-tunings train on the faulty
-    recording's train split)."""
+    recording's train split). With `--clean-control` also fine-tuned on the clean twin's train
+    split: the same frames with every label right, what a perfect audit could reach at most."""
 
     def measure(checkpoint: Path) -> dict[str, dict]:
         return {k: split_errors(checkpoint, rec, split, device) for k, (rec, split) in evaluations.items()}  # fmt: skip
 
     errors = {"start model": measure(args.init_from)}
     run_name = "excluded_frames" if args.whole_frames else "excluded"
+    variants = [("without", faulty, None, "all"), ("with exclusions", faulty, exclude, run_name)]
+    if args.clean_control:
+        variants.append(("clean labels", clean, None, "clean"))
     for seed in range(args.replicas):
-        for label, listed in (("without", None), ("with exclusions", exclude)):
-            run = out / f"finetune_{run_name if listed else 'all'}_s{seed}"
+        for label, recording, listed, kind in variants:
+            run = out / f"finetune_{kind}_s{seed}"
             config = recipe(
-                faulty, run, setting, seed, listed, args.init_from, args.finetune_epochs
+                recording, run, setting, seed, listed, args.init_from, args.finetune_epochs
             )
             t0 = time.perf_counter()
             errors[f"{label}, seed {seed}"] = measure(trained(config))
             print(
                 f"(d) {label}, seed {seed}: {(time.perf_counter() - t0) / 60:.1f} min", flush=True
             )
-    for label in ("without", "with exclusions"):
+    for label, *_ in variants:
         runs = [v for k, v in errors.items() if k.startswith(label + ",")]
         errors[f"{label}, mean"] = {
             where: {
@@ -479,6 +485,12 @@ def main() -> int:
         help="(d) also measures on every frame of the clean room of this seed (default: --seed "
         "+ 1; -1: none)",
     )
+    parser.add_argument(
+        "--clean-control",
+        action="store_true",
+        help="(d) with --init-from, also fine-tunes on the clean twin (every label right): the "
+        "most any exclusion list could gain",
+    )
     parser.add_argument("--out", type=Path, default=Path("benchmarks/out/audit"))
     args = parser.parse_args()
     if args.eval_room_seed is None:
@@ -572,7 +584,7 @@ def main() -> int:
             evaluations[f"every frame of another clean room ({room.name})"] = (room, None)
         if args.init_from is not None:
             errors = finetuned_errors(
-                args, faulty, evaluations, exclude, setting, out / "runs", device
+                args, faulty, clean, evaluations, exclude, setting, out / "runs", device
             )
         else:
             own = args.folds == 1 and not args.checkpoint and args.fold_init is None
