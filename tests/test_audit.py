@@ -260,6 +260,45 @@ def test_flipped_labels_are_found_and_stale_ones_are_no_evidence() -> None:
     assert all(0 <= f.score <= 1 and "LED message" in f.explanation for f in findings)
 
 
+def test_undoing_the_offset_reads_stale_rows_as_looks_at_the_message_they_show() -> None:
+    # One message a second and 300 ms of delay: a third of the rows are stale. Undone, they are
+    # looks at the message their image shows, each with that message's label.
+    table = synthetic_table(period_s=1.0, jitter_s=0.3, delay_s=0.3, flip=0.05, seed=8)
+    pred = noisy_predictions(table, np.random.default_rng(5), spread=3.0)
+    estimates = leds.estimate_clock_offsets(table.index, pred, table.events, LEDS)
+    assert all(e.significant for e in estimates)
+    stale = leds.stale_label_findings(table.index, table.events, LEDS, estimates)
+    explained = {(int(f.row), str(f.subject)) for f in stale}
+    shift = leds.undo_offsets_ns(table.index, estimates)
+    assert set(np.unique(shift)) == {int(round(e.offset_ms * 1e6)) for e in estimates}
+    corrected = leds.corrected_labels(table.index, table.events, LEDS, shift)
+    # The undone labels are the true ones wherever a flip does not say otherwise.
+    flips = np.zeros_like(corrected, bool)
+    for rid, (t, _) in table.events.items():
+        sel = (table.index["peer"] == rid).to_numpy()
+        k = np.searchsorted(t, table.index["t_ns"].to_numpy()[sel] + shift[sel], side="right") - 1
+        flips[sel] = table.flipped[rid][np.maximum(k, 0)]
+    known = corrected >= 0
+    assert (corrected[known & ~flips] == table.truth[known & ~flips]).mean() > 0.99
+    left_out, left_stats = leds.led_label_findings(table.index, pred, LEDS, table.events, explained)
+    undone, stats = leds.led_label_findings(
+        table.index, pred, LEDS, table.events, explained, shift_ns=shift
+    )
+    assert all(s.looks > u.looks for s, u in zip(stats, left_stats, strict=True))
+    truth = flipped_visible(table)
+
+    def recall(found: list) -> float:
+        return len({(f.row, f.subject) for f in found} & truth) / len(truth)
+
+    assert recall(undone) > recall(left_out), (recall(undone), recall(left_out))
+    # Without an offset nothing changes.
+    none = np.zeros(len(table.index), np.int64)
+    same, _ = leds.led_label_findings(
+        table.index, pred, LEDS, table.events, explained, shift_ns=none
+    )
+    assert [(f.row, f.subject) for f in same] == [(f.row, f.subject) for f in left_out]
+
+
 def test_led_audit_without_message_ids_judges_rows_and_leaves_a_blind_model_alone() -> None:
     table = synthetic_table(minutes=4, flip=0.05, seed=7)
     pred = noisy_predictions(table, np.random.default_rng(4), spread=0.5)

@@ -454,8 +454,11 @@ class LedAuditStats:
     note: str = ""
 
 
-def message_ids(index: pd.DataFrame, events: LedEvents | None) -> np.ndarray:
-    """Per row, which LED message of its peer gives its labels (-1 before the first).
+def message_ids(
+    index: pd.DataFrame, events: LedEvents | None, shift_ns: np.ndarray | None = None
+) -> np.ndarray:
+    """Per row, which LED message of its peer gives its labels (-1 before the first); with
+    `shift_ns` (per row), the message in force at t + shift instead.
 
     Labels come from messages, so a message is the unit that is right or wrong: every frame it
     covers is one more look at the same label. Without events each row is its own unit.
@@ -464,12 +467,38 @@ def message_ids(index: pd.DataFrame, events: LedEvents | None) -> np.ndarray:
     if not events:
         return ids
     t = index["t_ns"].to_numpy(np.int64)
+    if shift_ns is not None:
+        t = t + np.asarray(shift_ns, np.int64)
     peers = index["peer"].to_numpy()
     for number, peer in enumerate(sorted(events)):
         sel = peers == peer
         k = np.searchsorted(events[peer][0], t[sel], side="right") - 1
         ids[sel] = np.where(k >= 0, number * (1 << 32) + k, -1)
     return ids
+
+
+def undo_offsets_ns(index: pd.DataFrame, estimates: Sequence[OffsetEstimate]) -> np.ndarray:
+    """Per row, the significant clock offset of its (camera, peer) in ns (0 where none): the
+    labels at t + offset are the ones its image shows."""
+    shift = np.zeros(len(index), np.int64)
+    cameras, peers = index["camera"].to_numpy(), index["peer"].to_numpy()
+    for e in estimates:
+        if e.significant:
+            shift[(cameras == e.camera) & (peers == e.peer)] = int(round(e.offset_ms * 1e6))
+    return shift
+
+
+def corrected_labels(
+    index: pd.DataFrame, events: LedEvents, led_names: Sequence[str], shift_ns: np.ndarray
+) -> np.ndarray:
+    """(N, n) LED labels with the clock offset undone: the message in force at t + shift."""
+    out = np.stack([index[f"led_{k}"].to_numpy() for k in led_names], axis=1).astype(np.int64)
+    t = index["t_ns"].to_numpy(np.int64) + shift_ns
+    peers = index["peer"].to_numpy()
+    for peer, peer_events in events.items():
+        sel = (peers == peer) & (shift_ns != 0)
+        out[sel] = labels_at(t[sel], peer_events)
+    return out
 
 
 def led_label_findings(
@@ -480,6 +509,7 @@ def led_label_findings(
     explained: set[tuple[int, str]] | None = None,
     min_per_class: int = 5,
     looks: np.ndarray | None = None,
+    shift_ns: np.ndarray | None = None,
 ) -> tuple[list[Finding], list[LedAuditStats]]:
     """Visible, camera-facing LEDs whose label the model contradicts with confidence.
 
@@ -492,6 +522,13 @@ def led_label_findings(
     image shows the next message's state. They still carry this message's label, so a message
     judged wrong is a finding on them too (beside their `led_lag` finding): its label is wrong
     there for both reasons.
+
+    With `shift_ns` (per row, `undo_offsets_ns`: the measured clock offset) the evidence is read
+    with the offset undone instead: a row is a look at the message in force at t + shift, the one
+    its image shows, with that message's label, so the stale rows count too (for the next
+    message). With LED messages every second and a 300 ms delay a third of the frames are
+    stale; leaving them out left about two looks per message and camera. Findings still go to
+    the rows that carry a wrong message's label in the recording.
     """
     explained = explained or set()
     index = index.reset_index(drop=True)
@@ -500,6 +537,10 @@ def led_label_findings(
         looks = np.ones((len(index), len(led_names)), bool)
     held = aligned(predictions, index, "held_out")
     units = message_ids(index, events)
+    shifting = bool(events) and shift_ns is not None and bool(np.any(shift_ns != 0))
+    if shifting:
+        ev_units = message_ids(index, events, shift_ns)
+        ev_labels = corrected_labels(index, events, led_names, np.asarray(shift_ns, np.int64))
     rows = index["row"].to_numpy()
     t0 = int(index["t_ns"].min()) if len(index) else 0
     findings: list[Finding] = []
@@ -511,13 +552,19 @@ def led_label_findings(
         covered = lone & index[f"facing_{name}"].to_numpy(bool) & (label >= 0) & np.isfinite(p)
         covered &= units >= 0
         facing = covered & ~stale
-        use = facing & looks[:, k]
         positions = np.flatnonzero(facing)
+        if shifting:
+            ev_label, ev_unit = ev_labels[:, k], ev_units
+            use = lone & index[f"facing_{name}"].to_numpy(bool) & np.isfinite(p)
+            use &= (ev_label >= 0) & (ev_unit >= 0) & looks[:, k]
+        else:
+            ev_label, ev_unit = label, units
+            use = facing & looks[:, k]
         fit = label_error_posterior(
-            label[use], logit(p[use]), units[use], min_per_class=min_per_class
+            ev_label[use], logit(p[use]), ev_unit[use], min_per_class=min_per_class
         )
         if fit is None:
-            n_units = len(np.unique(units[use]))
+            n_units = len(np.unique(ev_unit[use]))
             stats.append(
                 LedAuditStats(
                     name, len(positions), int(use.sum()), n_units, np.nan, np.nan, np.nan, 0, 0,

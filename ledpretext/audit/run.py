@@ -51,6 +51,9 @@ class AuditConfig:
     # LED-label evidence: and where the model's P argmax is within this many of the peer's radii
     # (its farthest LED, at the row's depth) of mocap's projection (inf: anywhere)
     led_max_offset_radii: float = 2.0
+    # LED-label evidence: read with a significant clock offset undone, so the frames its stale
+    # labels cover count as looks at the message their image shows (False: left out)
+    undo_offset: bool = True
     flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
     min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
@@ -202,8 +205,9 @@ def _model_audits(
     )
     summary["led_evidence"] = {"presence_threshold": threshold, "looks": int(looks.sum())}
     notes += evidence_notes
+    shift = leds.undo_offsets_ns(index, estimates) if config.undo_offset else None
     led_findings, led_stats = leds.led_label_findings(
-        index, predictions, led_names, led_events, explained, looks=looks
+        index, predictions, led_names, led_events, explained, looks=looks, shift_ns=shift
     )
     findings += led_findings
     summary["led_labels"] = [asdict(s) for s in led_stats]
