@@ -549,17 +549,14 @@ def led_label_findings(
         p = aligned(predictions, index, f"led_{name}_prob")
         label = index[f"led_{name}"].to_numpy()
         stale = np.array([(int(r), name) in explained for r in rows], bool)
-        covered = lone & index[f"facing_{name}"].to_numpy(bool) & (label >= 0) & np.isfinite(p)
-        covered &= units >= 0
+        seen = lone & index[f"facing_{name}"].to_numpy(bool) & np.isfinite(p)
+        covered = seen & (label >= 0) & (units >= 0)
         facing = covered & ~stale
         positions = np.flatnonzero(facing)
-        if shifting:
-            ev_label, ev_unit = ev_labels[:, k], ev_units
-            use = lone & index[f"facing_{name}"].to_numpy(bool) & np.isfinite(p)
-            use &= (ev_label >= 0) & (ev_unit >= 0) & looks[:, k]
-        else:
-            ev_label, ev_unit = label, units
-            use = facing & looks[:, k]
+        ev_label, ev_unit = (ev_labels[:, k], ev_units) if shifting else (label, units)
+        use = seen & (ev_label >= 0) & (ev_unit >= 0) & looks[:, k]
+        if not shifting:
+            use &= ~stale  # their image shows the next message
         fit = label_error_posterior(
             ev_label[use], logit(p[use]), ev_unit[use], min_per_class=min_per_class
         )
