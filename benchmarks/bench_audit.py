@@ -87,7 +87,11 @@ def dropouts(minutes: float) -> tuple[tuple[float, float], ...]:
 
 
 def synth_configs(
-    minutes: float, size: tuple[int, int], seed: int, led_period_s: float = 5.0
+    minutes: float,
+    size: tuple[int, int],
+    seed: int,
+    led_period_s: float = 5.0,
+    fps: float = SynthConfig.fps,
 ) -> tuple[SynthConfig, SynthConfig]:
     faults = FaultConfig(
         flip_led_share=FLIP_SHARE, led_delay_s=INJECTED_DELAY_S, mocap_dropouts=dropouts(minutes)
@@ -101,6 +105,7 @@ def synth_configs(
         height=size[1],
         led_period_s=led_period_s,
         led_jitter_s=0.3 * led_period_s,
+        fps=fps,
     )
     return dataclasses.replace(base, faults=faults), base
 
@@ -442,6 +447,13 @@ def main() -> int:
         "--led-period", type=float, default=5.0, help="LED re-randomization period [s]"
     )
     parser.add_argument(
+        "--fps",
+        type=float,
+        default=SynthConfig.fps,
+        help="camera frame rate [Hz] (the paper's robots: 3); with the LED period it sets how "
+        "many frames show one LED message",
+    )
+    parser.add_argument(
         "--oracle",
         type=float,
         default=0.0,
@@ -504,9 +516,12 @@ def main() -> int:
     device = resolve_device("auto")
 
     # (a) the faulty recording and its clean twin
-    faulty_cfg, clean_cfg = synth_configs(minutes, setting["size"], args.seed, args.led_period)
-    # cached recordings are per length, seed and LED period
-    tag = f"{minutes:g}min_seed{args.seed}_led{args.led_period:g}s"
+    faulty_cfg, clean_cfg = synth_configs(
+        minutes, setting["size"], args.seed, args.led_period, args.fps
+    )
+    # cached recordings are per length, seed, LED period and (where not the default) frame rate
+    fps_tag = "" if args.fps == SynthConfig.fps else f"_{args.fps:g}fps"
+    tag = f"{minutes:g}min_seed{args.seed}_led{args.led_period:g}s{fps_tag}"
     faulty, clean = out / "data" / f"faulty_{tag}.mcap", out / "data" / f"clean_{tag}.mcap"
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
         truth, _ = pool.map(_generate, [(faulty_cfg, faulty), (clean_cfg, clean)])
@@ -573,13 +588,10 @@ def main() -> int:
             # seed 11); every frame of another clean room measures the same models on ten times
             # as many visible frames (docs/audits.md, step (d)).
             room_cfg = synth_configs(
-                minutes, setting["size"], args.eval_room_seed, args.led_period
+                minutes, setting["size"], args.eval_room_seed, args.led_period, args.fps
             )[1]
-            room = (
-                out
-                / "data"
-                / f"clean_{minutes:g}min_seed{args.eval_room_seed}_led{args.led_period:g}s.mcap"
-            )
+            room_tag = f"{minutes:g}min_seed{args.eval_room_seed}_led{args.led_period:g}s{fps_tag}"
+            room = out / "data" / f"clean_{room_tag}.mcap"
             _generate((room_cfg, room))
             evaluations[f"every frame of another clean room ({room.name})"] = (room, None)
         if args.init_from is not None:
