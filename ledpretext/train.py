@@ -78,6 +78,18 @@ class LossConfig:
     # "impute" the frame's mean known-label BCE per cell (no gradient; losses.pretext_loss).
     # Measured in step (d) of docs/audits.md: no better, so the paper's masking stays.
     masked_labels: Literal["drop", "impute"] = "drop"
+    # Pretext: from this epoch on (0-based; 0 = never) W is clamped (1 + cos) / 2 whatever `clamp`
+    # says. The shifted clamp cannot start training (docs/method.md, "The clamp of W"), so it can
+    # only take over once the relu run has left chance; model selection starts over there, since
+    # the two losses differ in value (the shifted W keeps weight on LEDs that cannot be read).
+    shifted_from_epoch: int = 0
+
+
+def clamp_at(config: LossConfig, epoch: int) -> Literal["relu", "shifted"]:
+    """The W clamp of (0-based) `epoch`: `clamp`, or "shifted" from `shifted_from_epoch` on."""
+    if config.shifted_from_epoch > 0 and epoch >= config.shifted_from_epoch:
+        return "shifted"
+    return config.clamp
 
 
 def heading_mix(config: LossConfig, epoch: float) -> float:
@@ -184,6 +196,7 @@ class TrainConfig:
             "led_mil",
             "flip_consistency",
             "flip_start_epochs",
+            "shifted_from_epoch",
         ):
             if getattr(self.loss, name) < 0:
                 raise ConfigError(
@@ -218,15 +231,17 @@ def compute_loss(
     width: int,
     led_names: tuple[str, ...] | None = None,
     mix: float = 1.0,
+    epoch: int = 0,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-    """The configured loss; `mix` is the pretext's `heading_mix` (validation uses the full loss)."""
+    """The configured loss at (0-based) `epoch`; `mix` is the pretext's `heading_mix`
+    (validation uses the full loss)."""
     if config.kind == "pretext":
         return pretext_loss(
             out,
             batch["leds"],
             batch["led_mask"],
             azimuths,
-            clamp=config.clamp,
+            clamp=clamp_at(config, epoch),
             p_norm=config.p_norm,
             heading_mix=mix,
             led_aux=config.led_aux,
@@ -308,8 +323,10 @@ def validate(
     config: TrainConfig,
     azimuths: torch.Tensor,
     device: torch.device,
+    epoch: int = 0,
 ) -> dict[str, float]:
-    """Validation pretext (or upperbound) loss, plus pose errors on visible frames for the log."""
+    """Validation pretext (or upperbound) loss after (0-based) `epoch`, with that epoch's W clamp,
+    plus pose errors on visible frames for the log."""
     model.eval()
     total, count = 0.0, 0
     width = model.input_size[0]
@@ -317,7 +334,7 @@ def validate(
         idx = torch.arange(start, min(start + 64, len(frames)))
         batch = batch_of(frames, idx, device)
         _, parts = compute_loss(
-            config.loss, model(batch["image"]), batch, azimuths, model.stride, width
+            config.loss, model(batch["image"]), batch, azimuths, model.stride, width, epoch=epoch
         )
         # The paper's loss with full cosine weights and without the auxiliary LED term: the
         # same yardstick for every epoch, whatever the schedule was doing at the time.
@@ -371,7 +388,7 @@ def train_epoch(
         mix = heading_mix(config.loss, epoch + step / steps)
         out = model(batch["image"])
         loss, parts = compute_loss(
-            config.loss, out, batch, azimuths, model.stride, width, led_names, mix
+            config.loss, out, batch, azimuths, model.stride, width, led_names, mix, epoch
         )
         if pairs:
             n = len(idx)
@@ -521,7 +538,10 @@ def train(config: TrainConfig) -> Path:
         )
         progress.phase("validating", epoch=epoch + 1)
         evaluated = model if ema is None else ema.module  # what is judged and saved
-        stats |= validate(evaluated, val_set, config, azimuths, device) if len(val_set) else {}
+        if len(val_set):
+            stats |= validate(evaluated, val_set, config, azimuths, device, epoch)
+        if epoch > 0 and clamp_at(config.loss, epoch) != clamp_at(config.loss, epoch - 1):
+            best = math.inf  # another loss from here: select among this clamp's epochs only
         stats |= {
             "epoch": epoch + 1,
             "attempt": attempt,

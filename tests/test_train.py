@@ -518,3 +518,34 @@ def test_flip_consistency_trains_on_mirrored_pairs(tiny_recording: Path, tmp_pat
     # Without flip augmentation the term still finds the LEDs' mirror partners.
     bad = dataclasses.replace(config, augment=dataclasses.replace(config.augment, hflip_p=0.0))
     assert preflight(bad) is not None  # the recording's LEDs do mirror
+
+
+def test_the_clamp_switches_to_shifted_and_selection_starts_over(
+    tiny_recording: Path, tmp_path: Path
+) -> None:
+    from ledpretext.data import led_layout, load_frames
+    from ledpretext.recording import Recording
+    from ledpretext.train import clamp_at, validate
+
+    switching = LossConfig(shifted_from_epoch=1)
+    assert [clamp_at(switching, e) for e in (0, 1, 7)] == ["relu", "shifted", "shifted"]
+    assert clamp_at(LossConfig(), 7) == "relu"
+    config = tiny_config(tiny_recording, tmp_path / "run", shifted_from_epoch=1)
+    train(config)
+    metrics = read_metrics(tmp_path / "run")
+    # Model selection starts over at the switch: the best checkpoint is the shifted epoch's,
+    # whatever the relu epoch's loss was (the two losses differ in value).
+    assert load_checkpoint(tmp_path / "run" / "best.safetensors").epoch == 2
+    # And that epoch's validation loss is the shifted-clamp loss of its weights, not relu's.
+    model, _ = load_model(load_checkpoint(tmp_path / "run" / "last.safetensors"))
+    with Recording.open(tiny_recording) as rec:
+        val = load_frames([rec], config.data, "val", model.input_size, progress=False)
+        azimuths = torch.as_tensor(led_layout([rec]).led_azimuths, dtype=torch.float32)
+    model = model.to(memory_format=torch.channels_last)
+    shifted = validate(model, val, config, azimuths, torch.device("cpu"), epoch=1)
+    relu = validate(model, val, config, azimuths, torch.device("cpu"), epoch=0)
+    assert metrics[1]["val_loss"] == pytest.approx(shifted["val_loss"], rel=1e-4)
+    assert shifted["val_loss"] != pytest.approx(relu["val_loss"], rel=1e-4)
+    bad = tiny_config(tiny_recording, tmp_path / "bad", shifted_from_epoch=-1)
+    with pytest.raises(ConfigError, match="shifted_from_epoch"):
+        train(bad)
