@@ -64,6 +64,7 @@ SETTINGS = {
         batch=16,
         lr=2e-3,
         wide=dict(input_width=160, epochs=1, ub_epochs=1, clamp="shifted"),
+        shifted_from=0,
     ),
     "cpu": dict(
         train=(15.0, 15.0, 15.0),
@@ -84,6 +85,12 @@ SETTINGS = {
         # (a lit one); seeds 0-2: 29.5, 28.2, 35.0 -> 25.5, 22.9, 30.4 deg (docs/method.md,
         # "The clamp of W").
         wide=dict(input_width=160, epochs=4, ub_epochs=2, clamp="shifted"),
+        # And the first stage switches to it once it has left chance (epoch 3 of 20; the restart
+        # test reads epoch 2): seeds 0-2 read 24.8, 34.1, 33.7 px / 21.4, 24.0, 22.0 deg after
+        # it against 27.5, 34.7, 36.4 / 34.7, 30.8, 30.4 with relu throughout, and 21.3, 30.9,
+        # 28.8 / 21.6, 22.0, 21.6 after the second stage against 23.9, 29.7, 29.8 / 22.8, 27.2,
+        # 22.7 (docs/method.md, "The clamp of W").
+        shifted_from=3,
     ),
     "full": dict(
         train=(60.0,) * 4,
@@ -95,6 +102,7 @@ SETTINGS = {
         batch=32,
         lr=1e-3,
         wide=None,  # already at the paper's resolution
+        shifted_from=0,  # not measured at this scale: the paper's relu throughout
     ),
 }
 TRAIN_SEEDS = (101, 102, 103, 104)
@@ -292,6 +300,14 @@ def main() -> int:
         'docs/method.md, "The clamp of W")',
     )
     parser.add_argument(
+        "--shifted-from",
+        type=int,
+        default=None,
+        help="the Pretext's first stage switches its W clamp to the shifted one from this "
+        "(0-based) epoch on (LossConfig.shifted_from_epoch; default: the setting's, 3 on the "
+        "CPU; 0 = relu throughout, the paper's)",
+    )
+    parser.add_argument(
         "--ema-decay",
         type=float,
         default=0.0,
@@ -315,11 +331,17 @@ def main() -> int:
         # The CPU budget trains on in-view frames only (docs/method.md); a GPU affords all frames.
         only_visible=name != "full",
     )
+    shifted_from = s["shifted_from"] if args.shifted_from is None else args.shifted_from
+    first_suffix = f"_sf{shifted_from}" if shifted_from else ""
     configs = [
         TrainConfig(
             data=data,
             model=dataclasses.replace(recipe_model(), builder=args.builder or s["builder"]),
-            loss=dataclasses.replace(recipe_loss(), kind=kind),  # type: ignore[arg-type]
+            loss=dataclasses.replace(
+                recipe_loss(),
+                kind=kind,  # type: ignore[arg-type]
+                shifted_from_epoch=shifted_from if kind == "pretext" else 0,
+            ),
             optim=OptimConfig(
                 epochs=epochs if kind == "pretext" else args.epochs or s["ub_epochs"],
                 batch_size=s["batch"],
@@ -330,7 +352,7 @@ def main() -> int:
                 ema_decay=args.ema_decay,
             ),
             augment=recipe_augment(),
-            run_dir=out / "runs" / f"{kind}_r{replica}",
+            run_dir=out / "runs" / f"{kind}_r{replica}{first_suffix if kind == 'pretext' else ''}",
             seed=replica,
             threads=threads,
             progress=False,
@@ -381,13 +403,23 @@ def main() -> int:
     elapsed = time.perf_counter() - started
     print(
         f"\nTable I ({name}, {args.builder or s['builder']}, {args.replicas} replicas, {epochs} epochs (Upperbound "
-        f"{args.epochs or s['ub_epochs']}){wide_note(wide)}, {elapsed / 60:.1f} min, "
+        f"{args.epochs or s['ub_epochs']}"
+        + (f"; Pretext W shifted from epoch {shifted_from}" if shifted_from else "")
+        + f"){wide_note(wide)}, {elapsed / 60:.1f} min, "
         f"torch threads {torch.get_num_threads()}):\n"
     )
     print(markdown)
     print("\n".join(ratios))
     (out / "run.json").write_text(
-        json.dumps({"setting": name, "seconds": elapsed, "epochs": epochs, "wide": wide})
+        json.dumps(
+            {
+                "setting": name,
+                "seconds": elapsed,
+                "epochs": epochs,
+                "shifted_from": shifted_from,
+                "wide": wide,
+            }
+        )
     )
     return 0
 
