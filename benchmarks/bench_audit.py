@@ -110,6 +110,13 @@ def synth_configs(
     return dataclasses.replace(base, faults=faults), base
 
 
+def recording_tag(minutes: float, seed: int, led_period_s: float, fps: float) -> str:
+    """A generated room's cache name: per length, seed, LED period and (where not the default)
+    frame rate."""
+    fps_tag = "" if fps == SynthConfig.fps else f"_{fps:g}fps"
+    return f"{minutes:g}min_seed{seed}_led{led_period_s:g}s{fps_tag}"
+
+
 def _generate(args: tuple[SynthConfig, Path]) -> pd.DataFrame:
     config, path = args
     truth_file = path.with_name(path.stem + ".truth.parquet")
@@ -519,9 +526,7 @@ def main() -> int:
     faulty_cfg, clean_cfg = synth_configs(
         minutes, setting["size"], args.seed, args.led_period, args.fps
     )
-    # cached recordings are per length, seed, LED period and (where not the default) frame rate
-    fps_tag = "" if args.fps == SynthConfig.fps else f"_{args.fps:g}fps"
-    tag = f"{minutes:g}min_seed{args.seed}_led{args.led_period:g}s{fps_tag}"
+    tag = recording_tag(minutes, args.seed, args.led_period, args.fps)
     faulty, clean = out / "data" / f"faulty_{tag}.mcap", out / "data" / f"clean_{tag}.mcap"
     with ProcessPoolExecutor(max_workers=2, mp_context=mp.get_context("spawn")) as pool:
         truth, _ = pool.map(_generate, [(faulty_cfg, faulty), (clean_cfg, clean)])
@@ -590,7 +595,7 @@ def main() -> int:
             room_cfg = synth_configs(
                 minutes, setting["size"], args.eval_room_seed, args.led_period, args.fps
             )[1]
-            room_tag = f"{minutes:g}min_seed{args.eval_room_seed}_led{args.led_period:g}s{fps_tag}"
+            room_tag = recording_tag(minutes, args.eval_room_seed, args.led_period, args.fps)
             room = out / "data" / f"clean_{room_tag}.mcap"
             _generate((room_cfg, room))
             evaluations[f"every frame of another clean room ({room.name})"] = (room, None)
