@@ -20,6 +20,7 @@ from ledpretext.audit.findings import (
     row_finding,
 )
 from ledpretext.audit.labelnoise import auc, label_error_posterior, logit
+from ledpretext.audit.occlusion import OcclusionOptions, occlusion_scores
 from ledpretext.audit.predictions import aligned
 from ledpretext.robots import CameraIntrinsics, RobotDescription
 
@@ -35,6 +36,11 @@ class ProjectionOptions:
     block_s: float = 10.0  # bootstrap block length for the calibration offset (frames correlate)
     bootstrap: int = 300
     seed: int = 0
+    # An in-view frame where the model sees nothing is not a finding when its lines of sight run
+    # into something the other frames' misses put on the floor (`occlusion`) with at least this
+    # score (above 1: never explained).
+    occlusion_threshold: float = 0.6
+    occlusion: OcclusionOptions = OcclusionOptions()
 
 
 @dataclass
@@ -45,6 +51,7 @@ class ProjectionStats:
     flagged_outside: int = 0
     flagged_inside: int = 0
     partly_in_view: int = 0  # out-of-view frames left out: the robot's body reaches into the image
+    explained_by_occlusion: int = 0  # in-view frames the model misses, behind a carved occluder
     note: str = ""
     calibration: dict[str, dict] = field(default_factory=dict)  # per camera
 
@@ -125,6 +132,7 @@ def projection_findings(
     predictions: pd.DataFrame,
     options: ProjectionOptions = ProjectionOptions(),
     ambiguous: np.ndarray | None = None,
+    peer_radius_m: Mapping[str, float] | None = None,
 ) -> tuple[list[Finding], ProjectionStats, np.ndarray]:
     """Frames where the model confidently contradicts mocap's "in view".
 
@@ -134,7 +142,10 @@ def projection_findings(
     mocap's "in view" for the logit, 0.78 for `p_peak`, which saturates at 1 on half the
     in-view frames.) Also returns, per index row, whether the model sees the peer (the fit's
     class 1 is the more likely one; NaN where not judged), for the calibration audit. Rows in
-    `ambiguous` (per index row; `partly_in_view`) are not judged.
+    `ambiguous` (per index row; `partly_in_view`) are not judged. With `peer_radius_m` (peer ->
+    `robot_radius`) and mocap positions in the index, an in-view frame the model misses is not
+    a finding where `occlusion.occlusion_scores` puts an occluder on its lines of sight
+    (`options.occlusion_threshold`; counted in the stats instead).
     """
     index = index.reset_index(drop=True)
     stats = ProjectionStats()
@@ -168,18 +179,31 @@ def projection_findings(
     p_wrong = fit.p_wrong
     sees[frames.index.to_numpy()] = np.where(labels, 1.0 - p_wrong, p_wrong)
     typical = describe(float(np.median(score[labels])))
+    hidden = np.full(len(index), np.nan)
+    if peer_radius_m:
+        carved = occlusion_scores(index, sees, peer_radius_m, options.occlusion)
+        hidden = hidden if carved is None else carved
     findings = []
     t0 = int(index["t_ns"].min())
     flagged = np.flatnonzero(fit.flagged)
     for k, r in zip(flagged, records(frames.iloc[flagged], "u", "v", "depth"), strict=True):
         when = f"{(int(r['t_ns']) - t0) / 1e9:.2f} s"
         if labels[k]:
+            behind = float(hidden[int(frames.index[k])])
+            if behind >= options.occlusion_threshold:
+                stats.explained_by_occlusion += 1
+                continue
+            clear = (
+                f"; the other frames saw nothing standing in the way (occluder score {behind:.2f})"
+                if np.isfinite(behind)
+                else ""
+            )
             stats.flagged_inside += 1
             text = (
                 f"mocap projects {r['peer']} into the image at ({r['u']:.0f}, {r['v']:.0f}) px, "
                 f"{r['depth']:.2f} m away, but the model barely sees a robot: "
-                f"{describe(score[k])} (in-view frames: {typical} in the median; {when}): "
-                "occluded, or the pose is wrong"
+                f"{describe(score[k])} (in-view frames: {typical} in the median; {when}"
+                f"{clear}): occluded, or the pose is wrong"
             )
             kind = PROJECTED_INSIDE
         else:

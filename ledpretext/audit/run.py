@@ -57,6 +57,9 @@ class AuditConfig:
     flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
     min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
+    # A missed in-view frame whose lines of sight the other frames' misses mark as blocked at
+    # least this much is an occlusion, not a finding (docs/audits.md; above 1: never)
+    occlusion_threshold: float = 0.6
     bootstrap: int = 200  # resamples for the offset and calibration intervals
     seed: int = 0  # of the bootstrap resamples
     device: str = "auto"  # torch device for the predictions: "auto", "cpu", "cuda"
@@ -78,6 +81,7 @@ class AuditConfig:
             ("led_presence_quantile", 0 <= self.led_presence_quantile < 1),
             ("led_max_angle_deg", 0 < self.led_max_angle_deg <= 180),
             ("led_max_offset_radii", self.led_max_offset_radii > 0),
+            ("occlusion_threshold", self.occlusion_threshold > 0),
         ]
         for name, ok in checks:
             if not ok:
@@ -105,6 +109,7 @@ class AuditConfig:
         return projection.ProjectionOptions(
             min_auc=self.min_presence_auc,
             min_calibration_offset=self.min_calibration_offset,
+            occlusion_threshold=self.occlusion_threshold,
             bootstrap=self.bootstrap,
             seed=self.seed,
         )
@@ -215,7 +220,9 @@ def _model_audits(
 
     options = config.projection_options()
     ambiguous = projection.partly_in_view(index, cameras, peer_radius_m) if peer_radius_m else None
-    projected, stats, sees = projection.projection_findings(index, predictions, options, ambiguous)
+    projected, stats, sees = projection.projection_findings(
+        index, predictions, options, ambiguous, peer_radius_m
+    )
     findings += projected
     widths = {c: cam.width for c, cam in cameras.items()}
     calibration, cal_summary = projection.calibration_findings(
@@ -302,6 +309,12 @@ def format_result(run_id: int, store: Path, recording: Path, result: AuditResult
     for e in result.summary.get("clock_offsets", []):
         estimate = leds.OffsetEstimate(**{**e, "ci_ms": tuple(e["ci_ms"])})
         lines.append(f"clock offset {estimate.describe()}")
+    hidden = result.summary.get("projection", {}).get("explained_by_occlusion", 0)
+    if hidden:
+        lines.append(
+            f"projection: {hidden} in-view frames where the model sees nothing lie behind "
+            "something other frames ran into (occluded, not findings)"
+        )
     for note in result.summary.get("notes", []) + result.summary.get("checkpoint_notes", []):
         lines.append(f"note: {note}")
     return "\n".join(lines)
