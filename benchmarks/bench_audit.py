@@ -657,6 +657,8 @@ def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> 
     print(f"mocap dropouts found (every robot): {mocap['found']}/{len(mocap['spans'])} "
           f"{json.dumps(mocap['spans'])}")  # fmt: skip
     print(f"findings on the faulty recording: {json.dumps(result.counts())}")
+    hidden = result.summary.get("projection", {}).get("explained_by_occlusion", 0)
+    print(f"  in-view frames the model misses behind a carved occluder (not findings): {hidden}")
     false = clean["false"]
     print(
         f"false findings on the clean twin: {sum(false.values())} {json.dumps(false)} (and "
