@@ -85,12 +85,13 @@ SETTINGS = {
         # (a lit one); seeds 0-2: 29.5, 28.2, 35.0 -> 25.5, 22.9, 30.4 deg (docs/method.md,
         # "The clamp of W").
         wide=dict(input_width=160, epochs=4, ub_epochs=2, clamp="shifted"),
-        # And the first stage switches to it once it has left chance (epoch 3 of 20; the restart
-        # test reads epoch 2): seeds 0-2 read 24.8, 34.1, 33.7 px / 21.4, 24.0, 22.0 deg after
-        # it against 27.5, 34.7, 36.4 / 34.7, 30.8, 30.4 with relu throughout, and 21.3, 30.9,
-        # 28.8 / 21.6, 22.0, 21.6 after the second stage against 23.9, 29.7, 29.8 / 22.8, 27.2,
-        # 22.7 (docs/method.md, "The clamp of W").
-        shifted_from=3,
+        # And the first stage switches to it once it has left chance (0-based epoch 2 of 20, the
+        # epoch the restart test reads with relu): after the second stage seeds 0-2 read 20.1,
+        # 28.7, 28.5 px / 20.3, 22.0, 22.2 deg against 21.3, 30.9, 28.8 / 21.6, 22.0, 21.6 from
+        # epoch 3 and 23.9, 29.7, 29.8 / 22.8, 27.2, 22.7 with relu throughout; on a second test
+        # room (seed 304) 20.9, 29.8, 28.8 / 20.3, 23.2, 23.6 against 22.0, 32.7, 29.0 / 21.3,
+        # 23.5, 22.6 from epoch 3 (docs/method.md, "The clamp of W").
+        shifted_from=2,
     ),
     "full": dict(
         train=(60.0,) * 4,
@@ -304,7 +305,7 @@ def main() -> int:
         type=int,
         default=None,
         help="the Pretext's first stage switches its W clamp to the shifted one from this "
-        "(0-based) epoch on (LossConfig.shifted_from_epoch; default: the setting's, 3 on the "
+        "(0-based) epoch on (LossConfig.shifted_from_epoch; default: the setting's, 2 on the "
         "CPU; 0 = relu throughout, the paper's)",
     )
     parser.add_argument(
