@@ -132,13 +132,13 @@ def test_the_projection_audit_reports_the_wrong_pose_and_not_the_pillar() -> Non
     assert inside(off) == inside(plain)
 
 
-def test_the_cli_report_counts_the_frames_the_map_explained() -> None:
-    from pathlib import Path
+def test_the_run_notes_count_the_frames_the_map_explained() -> None:
+    from ledpretext.audit.run import projection_notes
 
-    from ledpretext.audit.run import AuditResult, format_result
-
-    result = AuditResult([], {"projection": {"explained_by_occlusion": 12}, "notes": []})
-    text = format_result(1, Path("s.sqlite"), Path("r.mcap"), result)
-    assert "12 in-view frames where the model sees nothing lie behind" in text
-    quiet = format_result(1, Path("s.sqlite"), Path("r.mcap"), AuditResult([], {"notes": []}))
-    assert "lie behind" not in quiet
+    notes = projection_notes(projection.ProjectionStats(explained_by_occlusion=12))
+    assert notes == [
+        "projection: 12 in-view frames where the model sees nothing lie behind something other "
+        "frames ran into (occluded, not findings)"
+    ]
+    assert projection_notes(projection.ProjectionStats()) == []
+    assert projection_notes(projection.ProjectionStats(note="skipped")) == ["skipped"]

@@ -231,9 +231,19 @@ def _model_audits(
     findings += calibration
     stats.calibration = cal_summary
     summary["projection"] = asdict(stats)
-    if stats.note:
-        notes.append(stats.note)
+    notes += projection_notes(stats)
     return findings, notes
+
+
+def projection_notes(stats: projection.ProjectionStats) -> list[str]:
+    """What the projection audit says beside its findings (shown by the CLI and the Audit page)."""
+    notes = [stats.note] if stats.note else []
+    if stats.explained_by_occlusion:
+        notes.append(
+            f"projection: {stats.explained_by_occlusion} in-view frames where the model sees "
+            "nothing lie behind something other frames ran into (occluded, not findings)"
+        )
+    return notes
 
 
 def audit_recording(
@@ -309,12 +319,6 @@ def format_result(run_id: int, store: Path, recording: Path, result: AuditResult
     for e in result.summary.get("clock_offsets", []):
         estimate = leds.OffsetEstimate(**{**e, "ci_ms": tuple(e["ci_ms"])})
         lines.append(f"clock offset {estimate.describe()}")
-    hidden = result.summary.get("projection", {}).get("explained_by_occlusion", 0)
-    if hidden:
-        lines.append(
-            f"projection: {hidden} in-view frames where the model sees nothing lie behind "
-            "something other frames ran into (occluded, not findings)"
-        )
     for note in result.summary.get("notes", []) + result.summary.get("checkpoint_notes", []):
         lines.append(f"note: {note}")
     return "\n".join(lines)
