@@ -127,7 +127,7 @@ def occlusion_scores(
         return scores
     grid = grid_for(xy[rows][:, [0, 2]].ravel(), xy[rows][:, [1, 3]].ravel(), options.cell_m)
     looks = _looks(grid, rows, xy, radius, sees, options)
-    blocked_w = looks.blocked_weight(looks.cell_score(grid, None, options), options)
+    blocked_w = looks.blocked_weight(looks.cell_score(grid, options), options)
     for _ in range(options.iterations):
         occ = looks.occupancy(grid, blocked_w, None, options)
         blocked_w = looks.blocked_weight(occ, options)
@@ -153,7 +153,6 @@ class _Looks:
     pair_line: np.ndarray  # per pair: its line
     pair_cell: np.ndarray  # per pair: its cell
     line_row: np.ndarray  # per line: its index row
-    line_centre: np.ndarray  # per line: whether it is its row's centre line
     line_blocked: np.ndarray  # per line: 1 - sees of its row
     line_free: np.ndarray  # per line: sees of its row on centre lines, 0 on side lines
     row_pairs: dict[int, np.ndarray]  # per row: its pairs
@@ -167,11 +166,9 @@ class _Looks:
             return None
         return np.concatenate([self.row_pairs[int(r)] for r in rows] or [np.zeros(0, np.int64)])
 
-    def cell_score(
-        self, grid: Grid, left_out: np.ndarray | None, options: OcclusionOptions
-    ) -> np.ndarray:
+    def cell_score(self, grid: Grid, options: OcclusionOptions) -> np.ndarray:
         """The plain count-based occluder score per cell (every blocked line marks every cell)."""
-        return self.occupancy(grid, self.line_blocked[self.pair_line], left_out, options)
+        return self.occupancy(grid, self.line_blocked[self.pair_line], None, options)
 
     def totals(self, grid: Grid, blocked_w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Per cell, the blocked and the free weight of every pair."""
@@ -241,7 +238,6 @@ def _looks(
         pair_line=np.concatenate(pair_line).astype(np.int64),
         pair_cell=np.concatenate(pair_cell).astype(np.int64),
         line_row=lr,
-        line_centre=is_centre,
         line_blocked=1.0 - sees[lr],
         line_free=np.where(is_centre, sees[lr], 0.0),
         row_pairs=row_pairs,
