@@ -77,6 +77,9 @@ def main() -> int:
         "peer obstacles hide",
     )
     args = parser.parse_args()
+    if args.truth is not None and not args.truth.is_file():
+        print(f"--truth: no such file {args.truth}", file=sys.stderr)
+        return 2
     truth = pd.read_parquet(args.truth) if args.truth else None
     for run in args.runs:
         path = run / "eval" / args.eval / "per_sample.parquet"
