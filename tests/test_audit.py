@@ -400,6 +400,37 @@ def test_evidence_needs_the_models_p_on_the_peer_mocap_projects() -> None:
     assert looks[:, 0].tolist() == [True, True, True, True, True, False, False, False]
 
 
+def test_the_flag_threshold_drops_messages_the_fit_only_leans_against() -> None:
+    # LEDs the image does not show read weakly "off"; looks at them give labels saying "on"
+    # posteriors of being wrong between 0.5 and the near-certainty of a real flip. A message is
+    # a finding only at `min_posterior` or above: the flips stay, those messages go.
+    table = synthetic_table(flip=0.05, seed=10)
+    rng = np.random.default_rng(10)
+    index = table.index
+    pred = noisy_predictions(table, rng)
+    truth = flipped_visible(table)
+    # Whole messages hidden (an obstacle stands in front for seconds): 15% of bf's right "on"s.
+    units = leds.message_ids(index, table.events)
+    right_on = (index["led_bf"].to_numpy() == 1) & (table.truth[:, 0] == 1) & (units >= 0)
+    picked = np.unique(units[right_on])
+    picked = picked[rng.random(len(picked)) < 0.15]
+    hidden = right_on & np.isin(units, picked)
+    z = -0.5 + rng.normal(0, 1.0, len(index))  # "off", weakly: an LED no pixel of shows
+    pred.loc[hidden, "led_bf_prob"] = 1 / (1 + np.exp(-z[hidden]))
+    loose, _ = leds.led_label_findings(index, pred, LEDS, table.events, min_posterior=0.5)
+    strict, stats = leds.led_label_findings(index, pred, LEDS, table.events, min_posterior=0.95)
+    leaning = {(f.row, f.subject) for f in loose if f.score < 0.95}
+    assert {(f.row, f.subject) for f in strict} == {
+        (f.row, f.subject) for f in loose if f.score >= 0.95
+    }
+    # Measured: 294 findings at 0.5, 8 of them right labels; 284 at 0.95, none; 2 of 286 flips
+    # lean too.
+    assert len(leaning - truth) >= 5 and len(leaning & truth) <= 3
+    found = {(f.row, f.subject) for f in strict}
+    assert len(found & truth) / len(truth) >= 0.95 and found <= truth
+    assert sum(s.flagged_rows for s in stats) == len(strict)
+
+
 def test_clean_labels_give_almost_no_led_findings() -> None:
     table = synthetic_table(seed=8)
     pred = noisy_predictions(table, np.random.default_rng(6))

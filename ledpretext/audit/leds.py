@@ -510,14 +510,16 @@ def led_label_findings(
     min_per_class: int = 5,
     looks: np.ndarray | None = None,
     shift_ns: np.ndarray | None = None,
+    min_posterior: float = 0.5,
 ) -> tuple[list[Finding], list[LedAuditStats]]:
     """Visible, camera-facing LEDs whose label the model contradicts with confidence.
 
     Per LED, `label_error_posterior` on the logit of the model's LED probability, over the rows
     where that LED faces the camera, its peer is the frame's only visible one and, where `looks`
     (N, n) is given, the model sees the robot and that LED (`evidence_rows`), with the rows of one
-    LED message as one unit. Every facing row of a message whose label is more likely wrong than
-    right is a finding (the label is wrong for the whole message), scored by that probability.
+    LED message as one unit. Every facing row of a message whose label is wrong with probability
+    at least `min_posterior` (0.5: more likely wrong than right) is a finding (the label is wrong
+    for the whole message), scored by that probability.
     Rows in `explained` (stale labels the clock offset accounts for) are not evidence: their
     image shows the next message's state. They still carry this message's label, so a message
     judged wrong is a finding on them too (beside their `led_lag` finding): its label is wrong
@@ -571,7 +573,8 @@ def led_label_findings(
             continue
         p_wrong = pd.Series(fit.p_wrong, index=fit.units)
         frames = pd.Series(fit.count, index=fit.units)
-        flagged = np.flatnonzero(covered & np.isin(units, fit.units[fit.flagged]))
+        judged_wrong = fit.p_wrong >= min_posterior
+        flagged = np.flatnonzero(covered & np.isin(units, fit.units[judged_wrong]))
         for position, r in zip(flagged, records(index.iloc[flagged]), strict=True):
             unit = units[position]
             given = int(label[position])
@@ -608,7 +611,7 @@ def led_label_findings(
                 fit.separation,
                 fit.flip_rate[0],
                 fit.flip_rate[1],
-                int(fit.flagged.sum()),
+                int(judged_wrong.sum()),
                 len(flagged),
                 fit.expected_errors,
             )

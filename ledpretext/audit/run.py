@@ -54,6 +54,11 @@ class AuditConfig:
     # LED-label evidence: read with a significant clock offset undone, so the frames its stale
     # labels cover count as looks at the message their image shows (False: left out)
     undo_offset: bool = True
+    # An LED message is a finding where its label is at least this likely wrong (the posterior
+    # of the label-noise fit; 0.5: more likely wrong than right). Above 0.5 because the fit's
+    # two classes do not model looks at an LED the image does not show, which read like a dark
+    # one and inflate the posterior of labels saying "on" (docs/audits.md, "The flag threshold")
+    led_min_posterior: float = 0.95
     flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
     min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
@@ -81,6 +86,7 @@ class AuditConfig:
             ("led_presence_quantile", 0 <= self.led_presence_quantile < 1),
             ("led_max_angle_deg", 0 < self.led_max_angle_deg <= 180),
             ("led_max_offset_radii", self.led_max_offset_radii > 0),
+            ("led_min_posterior", 0.5 <= self.led_min_posterior < 1),
             ("occlusion_threshold", self.occlusion_threshold > 0),
         ]
         for name, ok in checks:
@@ -212,7 +218,14 @@ def _model_audits(
     notes += evidence_notes
     shift = leds.undo_offsets_ns(index, estimates) if config.undo_offset else None
     led_findings, led_stats = leds.led_label_findings(
-        index, predictions, led_names, led_events, explained, looks=looks, shift_ns=shift
+        index,
+        predictions,
+        led_names,
+        led_events,
+        explained,
+        looks=looks,
+        shift_ns=shift,
+        min_posterior=config.led_min_posterior,
     )
     findings += led_findings
     summary["led_labels"] = [asdict(s) for s in led_stats]
