@@ -536,6 +536,13 @@ def test_projection_faults_both_ways() -> None:
     kinds = {f.kind for f in findings}
     assert kinds == {"projected_inside", "projected_outside"} and stats.auc > 0.9
     assert np.nanmean(sees[index["visible"].to_numpy() & ~wrong]) > 0.9
+    # The audit's threshold (AuditConfig.min_posterior): the frames the fit is sure of stay.
+    sure, _, _ = projection.projection_findings(
+        index, pred, projection.ProjectionOptions(min_posterior=0.95)
+    )
+    kept = {f.row for f in sure}
+    assert kept <= found and all(f.score >= 0.95 for f in sure)
+    assert len(kept & truth) / len(truth) >= 0.85 and len(kept & truth) / len(kept) >= 0.95
 
 
 def test_projection_audit_prefers_the_p_logit_maximum_over_the_saturating_peak_share() -> None:

@@ -130,6 +130,9 @@ def test_the_projection_audit_reports_the_wrong_pose_and_not_the_pillar() -> Non
     never = dataclasses.replace(projection.ProjectionOptions(), occlusion_threshold=1.5)
     off, _, _ = projection.projection_findings(index, pred, never, peer_radius_m=radius)
     assert inside(off) == inside(plain)
+    strict = dataclasses.replace(projection.ProjectionOptions(), min_posterior=0.95)
+    sure, _, _ = projection.projection_findings(index, pred, strict, peer_radius_m=radius)
+    assert faults <= inside(sure)  # the wrong pose is not a case the fit only leans toward
 
 
 def test_the_run_notes_count_the_frames_the_map_explained() -> None:

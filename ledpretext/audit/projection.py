@@ -41,6 +41,8 @@ class ProjectionOptions:
     # score (above 1: never explained).
     occlusion_threshold: float = 0.6
     occlusion: OcclusionOptions = OcclusionOptions()
+    # A frame is a finding where the fit puts mocap's "in view" at least this likely wrong.
+    min_posterior: float = 0.5
 
 
 @dataclass
@@ -185,7 +187,7 @@ def projection_findings(
         hidden = hidden if carved is None else carved
     findings = []
     t0 = int(index["t_ns"].min())
-    flagged = np.flatnonzero(fit.flagged)
+    flagged = np.flatnonzero(fit.p_wrong >= options.min_posterior)
     for k, r in zip(flagged, records(frames.iloc[flagged], "u", "v", "depth"), strict=True):
         when = f"{(int(r['t_ns']) - t0) / 1e9:.2f} s"
         if labels[k]:

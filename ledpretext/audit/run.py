@@ -54,11 +54,12 @@ class AuditConfig:
     # LED-label evidence: read with a significant clock offset undone, so the frames its stale
     # labels cover count as looks at the message their image shows (False: left out)
     undo_offset: bool = True
-    # An LED message is a finding where its label is at least this likely wrong (the posterior
-    # of the label-noise fit; 0.5: more likely wrong than right). Above 0.5 because the fit's
-    # two classes do not model looks at an LED the image does not show, which read like a dark
-    # one and inflate the posterior of labels saying "on" (docs/audits.md, "The flag threshold")
-    led_min_posterior: float = 0.95
+    # A label is a finding where the label-noise fit puts the probability that it is wrong at
+    # least this high: an LED message's state, or mocap's "in view" of a frame (0.5: more likely
+    # wrong than right). Above 0.5 because the fit's two classes model neither looks at an LED
+    # the image does not show (they read like a dark one) nor a model's misses of a peer it could
+    # see; both only lean a right label toward "wrong" (docs/audits.md, "The flag threshold")
+    min_posterior: float = 0.95
     flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
     min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
@@ -86,7 +87,7 @@ class AuditConfig:
             ("led_presence_quantile", 0 <= self.led_presence_quantile < 1),
             ("led_max_angle_deg", 0 < self.led_max_angle_deg <= 180),
             ("led_max_offset_radii", self.led_max_offset_radii > 0),
-            ("led_min_posterior", 0.5 <= self.led_min_posterior < 1),
+            ("min_posterior", 0.5 <= self.min_posterior < 1),
             ("occlusion_threshold", self.occlusion_threshold > 0),
         ]
         for name, ok in checks:
@@ -116,6 +117,7 @@ class AuditConfig:
             min_auc=self.min_presence_auc,
             min_calibration_offset=self.min_calibration_offset,
             occlusion_threshold=self.occlusion_threshold,
+            min_posterior=self.min_posterior,
             bootstrap=self.bootstrap,
             seed=self.seed,
         )
@@ -225,7 +227,7 @@ def _model_audits(
         explained,
         looks=looks,
         shift_ns=shift,
-        min_posterior=config.led_min_posterior,
+        min_posterior=config.min_posterior,
     )
     findings += led_findings
     summary["led_labels"] = [asdict(s) for s in led_stats]
