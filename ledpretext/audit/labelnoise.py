@@ -36,9 +36,14 @@ class LabelNoise:
     flip_rate: tuple[float, float]  # P(wrong | given 0), P(wrong | given 1)
     separation: float  # (mean_1 - mean_0) / pooled spread: how well the model tells the classes
 
+    def judged_wrong(self, min_posterior: float = 0.5) -> np.ndarray:
+        """(U,) bool: the units whose label is wrong with probability at least `min_posterior`
+        (0.5: more likely wrong than right)."""
+        return self.p_wrong >= min_posterior
+
     @property
     def flagged(self) -> np.ndarray:
-        return self.p_wrong >= 0.5
+        return self.judged_wrong()
 
     @property
     def expected_errors(self) -> float:

@@ -573,7 +573,7 @@ def led_label_findings(
             continue
         p_wrong = pd.Series(fit.p_wrong, index=fit.units)
         frames = pd.Series(fit.count, index=fit.units)
-        judged_wrong = fit.p_wrong >= min_posterior
+        judged_wrong = fit.judged_wrong(min_posterior)
         flagged = np.flatnonzero(covered & np.isin(units, fit.units[judged_wrong]))
         for position, r in zip(flagged, records(index.iloc[flagged]), strict=True):
             unit = units[position]

@@ -187,7 +187,7 @@ def projection_findings(
         hidden = hidden if carved is None else carved
     findings = []
     t0 = int(index["t_ns"].min())
-    flagged = np.flatnonzero(fit.p_wrong >= options.min_posterior)
+    flagged = np.flatnonzero(fit.judged_wrong(options.min_posterior))
     for k, r in zip(flagged, records(frames.iloc[flagged], "u", "v", "depth"), strict=True):
         when = f"{(int(r['t_ns']) - t0) / 1e9:.2f} s"
         if labels[k]:
