@@ -7,8 +7,12 @@ header. The optimizer state for resuming sits beside it in a `*.optim.pt` file t
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
+import signal
+import threading
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -120,7 +124,40 @@ def save_optimizer(path: Path, optimizer: torch.optim.Optimizer, extra: dict[str
     os.replace(tmp, path)
 
 
+@contextlib.contextmanager
+def deferred_termination(
+    signals: tuple[signal.Signals, ...] = (signal.SIGTERM, signal.SIGINT),
+) -> Iterator[None]:
+    """Hold SIGTERM and SIGINT until the block ends, then act on them as before.
+
+    An epoch's state is several files (last weights, optimizer, best); a cancelled job
+    (SIGTERM) or Ctrl-C between two of them left weights of one epoch beside the optimizer
+    state of another, or none. Signals are only handled by Python in the main thread, so
+    elsewhere (and for a handler installed from C, which Python cannot restore) this holds
+    nothing.
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    caught: list[int] = []
+    previous: dict[signal.Signals, Any] = {}
+    for sig in signals:
+        handler = signal.getsignal(sig)
+        if handler is not None:
+            previous[sig] = handler
+            signal.signal(sig, lambda signum, _frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
+        for signum in dict.fromkeys(caught):  # each once, in the order they came
+            signal.raise_signal(signum)
+
+
 def load_optimizer(path: Path) -> dict[str, Any]:
+    if not Path(path).is_file():
+        raise CheckpointError("cannot resume: the optimizer state is missing", path)
     try:
         return torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:

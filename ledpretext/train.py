@@ -31,6 +31,7 @@ from ledpretext.augment import (
 )
 from ledpretext.checkpoint import (
     check_led_layout,
+    deferred_termination,
     load_checkpoint,
     load_optimizer,
     save_checkpoint,
@@ -585,9 +586,20 @@ def train(config: TrainConfig) -> Path:
                 train_started=time.time(),
             )
             continue
-        _save(
-            run_dir, model, config, robot, epoch, stats, optimizer, generator, best, improved, ema
-        )
+        with deferred_termination():  # a cancel waits until this epoch's files are all written
+            _save(
+                run_dir,
+                model,
+                config,
+                robot,
+                epoch,
+                stats,
+                optimizer,
+                generator,
+                best,
+                improved,
+                ema,
+            )
     progress.phase("done", epoch=config.optim.epochs)
     return run_dir / "best.safetensors"
 
@@ -779,6 +791,14 @@ def _maybe_resume(
                 source.path,
             ) from exc
     state = load_optimizer(run_dir / "last.optim.pt")
+    saved_epoch = state.get("epoch", ckpt.epoch)  # runs saved before it was recorded lack it
+    if saved_epoch != ckpt.epoch:
+        raise CheckpointError(
+            f"cannot resume: last.safetensors is epoch {ckpt.epoch} but last.optim.pt is epoch "
+            f"{saved_epoch} (the run stopped while saving); start it again without resume, or "
+            "from a saved epoch with init_from",
+            run_dir / "last.optim.pt",
+        )
     optimizer.load_state_dict(state["optimizer"])
     generator.set_state(state["generator"])
     if ema is not None:

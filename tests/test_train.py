@@ -5,6 +5,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
+import signal
 from pathlib import Path
 
 import numpy as np
@@ -150,6 +152,54 @@ def test_resume_continues_from_the_last_epoch(tiny_recording: Path, tmp_path: Pa
     config.resume = True
     train(config)
     assert [m["epoch"] for m in read_metrics(tmp_path / "run")] == [1, 2]
+
+
+def test_a_cancel_while_saving_waits_until_the_epoch_is_saved(
+    tiny_recording: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    run_dir = tmp_path / "run"
+    seen: list[tuple[int, bool]] = []
+
+    def on_term(signum: int, _frame: object) -> None:
+        optim = run_dir / "last.optim.pt"
+        seen.append(
+            (signum, optim.is_file() and torch.load(optim, weights_only=True)["epoch"] == 1)
+        )
+
+    def save_then_cancel(path: Path, *args, **kwargs) -> None:
+        save_checkpoint(path, *args, **kwargs)
+        if path.name == "last.safetensors":  # the moment that left a run without optimizer state
+            os.kill(os.getpid(), signal.SIGTERM)
+
+    monkeypatch.setattr("ledpretext.train.save_checkpoint", save_then_cancel)
+    previous = signal.signal(signal.SIGTERM, on_term)
+    try:
+        config = tiny_config(tiny_recording, run_dir)
+        config.optim.epochs = 1
+        train(config)
+        # Delivered once, after the optimizer state of the same epoch was written.
+        assert seen == [(signal.SIGTERM, True)]
+        assert signal.getsignal(signal.SIGTERM) is on_term  # and the handler is back
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+
+
+def test_resume_refuses_weights_and_optimizer_state_of_different_epochs(
+    tiny_recording: Path, tmp_path: Path
+) -> None:
+    run_dir = tmp_path / "run"
+    config = tiny_config(tiny_recording, run_dir)
+    config.optim.epochs = 2
+    train(config)
+    state = torch.load(run_dir / "last.optim.pt", weights_only=True)
+    torch.save({**state, "epoch": 1}, run_dir / "last.optim.pt")  # a save cut by SIGKILL
+    config.optim.epochs, config.resume = 3, True
+    with pytest.raises(CheckpointError, match="epoch 2 but last.optim.pt is epoch 1"):
+        train(config)
+    (run_dir / "last.optim.pt").unlink()
+    with pytest.raises(CheckpointError, match="optimizer state is missing"):
+        train(config)
+    assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2]  # nothing trained on a mix
 
 
 def test_weight_average_warms_up_then_averages() -> None:
