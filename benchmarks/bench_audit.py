@@ -326,10 +326,12 @@ def oracle_predictions(
     return pred
 
 
-def clean_findings(found: list, truth: pd.DataFrame) -> dict:
+def clean_findings(found: list, truth: pd.DataFrame, summary: dict | None = None) -> dict:
     """Findings on the clean twin per kind, with "in view but hidden" apart: a projected_inside
     finding where the drawn peer is (almost) fully occluded is the model being right about a
-    geometric label, not a false finding."""
+    geometric label, not a false finding. With the audit's summary, also the LED messages the
+    false led_label rows come from, of those judged: the message is what the audit judges (each
+    of its facing rows is a finding), so one wrong verdict is several rows."""
     hidden = (truth["peer_pixels"].to_numpy() == 0) | (
         truth["occluded_fraction"].fillna(1.0).to_numpy() >= 0.9
     )
@@ -340,7 +342,12 @@ def clean_findings(found: list, truth: pd.DataFrame) -> dict:
             occluded += 1
         else:
             false[f.kind] = false.get(f.kind, 0) + 1
-    return {"false": false, "hidden_peer": occluded}
+    led = (summary or {}).get("led_labels", [])
+    messages = {
+        "flagged": sum(s["flagged_messages"] for s in led),
+        "judged": sum(s["messages"] for s in led),
+    }
+    return {"false": false, "hidden_peer": occluded, "led_messages": messages}
 
 
 def audit_models(
@@ -571,7 +578,7 @@ def main() -> int:
     leds = led_scores(index, truth, result.findings, names, held_out)
     mocap = dropouts_found(result.findings, faulty_cfg.faults.mocap_dropouts, START_NS, robots)
 
-    twin = clean_findings(clean_result.findings, truth)
+    twin = clean_findings(clean_result.findings, truth, clean_result.summary)
     kinds = tuple(k for k in args.exclude_kinds.split(",") if k)
     rule = ExclusionRule("score", 0.5, kinds=kinds, per_led=not args.whole_frames)
     entries = store.exclusion_entries(faulty.name, rule)
@@ -664,6 +671,12 @@ def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> 
         f"false findings on the clean twin: {sum(false.values())} {json.dumps(false)} (and "
         f"{clean['hidden_peer']} projected_inside where the peer is in view but hidden)"
     )
+    messages = clean.get("led_messages", {})
+    if messages.get("judged"):
+        print(
+            f"  led_label on the clean twin: {false.get('led_label', 0)} rows from "
+            f"{messages['flagged']} of the {messages['judged']} LED messages judged"
+        )
     for note in result.summary.get("notes", []) + notes:
         print(f"note: {note}", flush=True)
 
