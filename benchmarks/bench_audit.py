@@ -688,6 +688,35 @@ def report_training(listed: str, errors: dict, elapsed: float, rule: str) -> Non
     for where, models in errors.items():
         print(f"\ntraining without / with the exclusion list ({listed}: {rule}), {where}:")
         report_errors(models)
+        if verdict := list_verdict(models):
+            print(f"  {verdict}")
+
+
+def list_verdict(models: dict[str, dict]) -> str:
+    """How often the list lowered each error: per seed (the model with the list against the one
+    without it of the same seed), and on the means."""
+    pairs = {}
+    for key in models:
+        suffix = key.removeprefix("without")
+        if key.startswith("without") and f"with exclusions{suffix}" in models:
+            pairs[suffix] = (models[key], models[f"with exclusions{suffix}"])
+    mean = pairs.pop(", mean", None)
+    seeds = list(pairs.values())
+    parts = []
+    for metric, name, unit in (
+        ("E_uv_median", "E_uv", "px"),
+        ("E_psi_median", "E_psi", "deg"),
+        ("E_uv_median_unhidden", "E_uv (peer <= 5% hidden)", "px"),
+        ("E_psi_median_unhidden", "E_psi (peer <= 5% hidden)", "deg"),
+    ):
+        if not seeds or not all(metric in a and metric in b for a, b in seeds):
+            continue
+        lower = sum(b[metric] < a[metric] for a, b in seeds)
+        text = f"{name} lower in {lower} of {len(seeds)} seed(s)"
+        if mean is not None:
+            text += f" (means {mean[0][metric]:.1f} -> {mean[1][metric]:.1f} {unit})"
+        parts.append(text)
+    return "with the list: " + "; ".join(parts) if parts else ""
 
 
 def report_errors(errors: dict) -> None:

@@ -1,0 +1,68 @@
+"""The audit benchmark's reporting: what it says about the exclusion list and the clean twin
+(no training, no recordings)."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from ledpretext.audit.findings import Finding
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(scope="module")
+def bench():
+    spec = importlib.util.spec_from_file_location(
+        "bench_audit", ROOT / "benchmarks" / "bench_audit.py"
+    )
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def errors(uv: float, psi: float) -> dict[str, float]:
+    return {"E_uv_median": uv, "E_psi_median": psi}
+
+
+def test_the_verdict_counts_seeds_where_the_list_lowered_each_error(bench) -> None:
+    models = {
+        "start model": errors(30.0, 20.0),
+        "without, seed 0": errors(29.0, 25.0),
+        "with exclusions, seed 0": errors(27.0, 21.0),
+        "without, seed 1": errors(28.0, 26.0),
+        "with exclusions, seed 1": errors(28.0, 22.0),  # a tie is not lower
+        "clean labels, seed 0": errors(1.0, 1.0),  # a control, not a pair
+        "without, mean": errors(28.5, 25.5),
+        "with exclusions, mean": errors(27.5, 21.5),
+    }
+    verdict = bench.list_verdict(models)
+    assert "E_uv lower in 1 of 2 seed(s) (means 28.5 -> 27.5 px)" in verdict
+    assert "E_psi lower in 2 of 2 seed(s) (means 25.5 -> 21.5 deg)" in verdict
+    assert "hidden" not in verdict  # no unhidden figures given, none reported
+    single = bench.list_verdict({"without": errors(3, 2), "with exclusions": errors(4, 1)})
+    assert single == "with the list: E_uv lower in 0 of 1 seed(s); E_psi lower in 1 of 1 seed(s)"
+    assert bench.list_verdict({"start model": errors(1, 1)}) == ""
+
+
+def test_clean_twin_findings_count_the_led_messages_behind_the_rows(bench) -> None:
+    truth = pd.DataFrame(
+        {"peer_pixels": [50, 0, 40], "occluded_fraction": [0.0, float("nan"), 0.2]}
+    )
+
+    def finding(kind: str, row: int) -> Finding:
+        return Finding(kind=kind, score=0.99, explanation="", row=row)
+
+    found = [finding("led_label", 0), finding("led_label", 2), finding("projected_inside", 1)]
+    summary = {"led_labels": [{"messages": 400, "flagged_messages": 1}, {"messages": 380, "flagged_messages": 0}]}  # fmt: skip
+    twin = bench.clean_findings(found, truth, summary)
+    assert twin["false"] == {"led_label": 2}
+    assert twin["hidden_peer"] == 1  # the peer is in view but not drawn: the model is right
+    assert twin["led_messages"] == {"flagged": 1, "judged": 780}
+    assert bench.clean_findings(found, truth)["led_messages"] == {"flagged": 0, "judged": 0}
