@@ -804,6 +804,14 @@ def test_audit_index_runs_every_audit_and_counts_them() -> None:
     assert counts["led_label"] > 0 and counts["led_lag"] > 0 and counts["clock_offset"] == 2
     assert "mocap_gap" not in counts and result.summary["counts"] == counts
     assert "images not decoded" in result.summary["notes"]
+    stats = result.summary["led_labels"]
+    flagged = sum(s["flagged_messages"] for s in stats)
+    assert 0 < flagged < sum(s["flagged_rows"] for s in stats) == counts["led_label"]
+    judged = sum(s["messages"] for s in stats)
+    assert (
+        f"LED labels: {counts['led_label']} led_label rows come from {flagged} of the {judged} "
+        "LED messages judged"
+    ) in " ".join(result.summary["notes"])
     assert {o["camera"] for o in result.summary["clock_offsets"]} == {"RM1", "RM2"}
     assert all(f.kind in KINDS for f in result.findings)
 

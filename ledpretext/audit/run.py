@@ -232,6 +232,8 @@ def _model_audits(
     findings += led_findings
     summary["led_labels"] = [asdict(s) for s in led_stats]
     notes += [f"LED {s.led}: {s.note}" for s in led_stats if s.note]
+    if led_findings:
+        notes.append(led_message_note(led_stats))
 
     options = config.projection_options()
     ambiguous = projection.partly_in_view(index, cameras, peer_radius_m) if peer_radius_m else None
@@ -248,6 +250,17 @@ def _model_audits(
     summary["projection"] = asdict(stats)
     notes += projection_notes(stats)
     return findings, notes
+
+
+def led_message_note(stats: Sequence[leds.LedAuditStats]) -> str:
+    """The LED-label audit judges messages, not frames: how many rows come from how many."""
+    rows = sum(s.flagged_rows for s in stats)
+    flagged = sum(s.flagged_messages for s in stats)
+    judged = sum(s.messages for s in stats)
+    return (
+        f"LED labels: {rows} led_label rows come from {flagged} of the {judged} LED messages "
+        "judged (a message judged wrong is a finding on every facing row it labels)"
+    )
 
 
 def projection_notes(stats: projection.ProjectionStats) -> list[str]:
