@@ -3,27 +3,17 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
-import sys
 from pathlib import Path
 
 import pytest
+from bench_support import load_benchmark
 
 from ledpretext.train import OptimConfig, TrainConfig, recipe_loss
-
-ROOT = Path(__file__).resolve().parents[1]
 
 
 @pytest.fixture(scope="module")
 def bench():
-    spec = importlib.util.spec_from_file_location(
-        "reproduce_table", ROOT / "benchmarks" / "reproduce_table.py"
-    )
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses and spawn workers look modules up by name
-    spec.loader.exec_module(module)
-    return module
+    return load_benchmark("reproduce_table")
 
 
 def first_stage(kind: str, run_dir: Path) -> TrainConfig:
