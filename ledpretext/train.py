@@ -586,20 +586,9 @@ def train(config: TrainConfig) -> Path:
                 train_started=time.time(),
             )
             continue
-        with deferred_termination():  # a cancel waits until this epoch's files are all written
-            _save(
-                run_dir,
-                model,
-                config,
-                robot,
-                epoch,
-                stats,
-                optimizer,
-                generator,
-                best,
-                improved,
-                ema,
-            )
+        _save(
+            run_dir, model, config, robot, epoch, stats, optimizer, generator, best, improved, ema
+        )
     progress.phase("done", epoch=config.optim.epochs)
     return run_dir / "best.safetensors"
 
@@ -806,6 +795,7 @@ def _maybe_resume(
     return ckpt.epoch, float(state.get("best", math.inf))
 
 
+@deferred_termination()  # a fresh hold on every call (contextlib's context decorator)
 def _save(
     run_dir: Path,
     model: LedFCN,
@@ -821,7 +811,8 @@ def _save(
 ) -> None:
     """Every epoch keeps its own checkpoint (for the evolution view), plus last and best. With
     weight averaging these hold the average (what was validated); the trained weights go to
-    last.train.safetensors for resuming."""
+    last.train.safetensors for resuming. A cancel (SIGTERM) or Ctrl-C meanwhile waits until all
+    of them are written: resuming needs weights and optimizer state of the same epoch."""
     cfg = to_dict(config)
     evaluated = model if ema is None else ema.module
     save_checkpoint(
