@@ -671,8 +671,8 @@ def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> 
         f"false findings on the clean twin: {sum(false.values())} {json.dumps(false)} (and "
         f"{clean['hidden_peer']} projected_inside where the peer is in view but hidden)"
     )
-    messages = clean.get("led_messages", {})
-    if messages.get("judged"):
+    messages = clean["led_messages"]  # clean_findings always counts them (0 without a model)
+    if messages["judged"]:
         print(
             f"  led_label on the clean twin: {false.get('led_label', 0)} rows from "
             f"{messages['flagged']} of the {messages['judged']} LED messages judged"
