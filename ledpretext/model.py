@@ -60,7 +60,7 @@ class Conv:
     """One Conv-BN-ReLU block of the body, with 'same' padding."""
 
     channels: int  # output channels before the width multiplier
-    kernel: int = 3  # square kernel size
+    kernel: int | tuple[int, int] = 3  # square kernel size, or (height, width)
     dilation: int = 1
 
 
@@ -71,8 +71,12 @@ LayerSpec = Conv | Literal["pool"]
 class ConvBlock(nn.Sequential):
     """Conv (no bias: BN follows) -> BatchNorm -> ReLU."""
 
-    def __init__(self, in_channels: int, out_channels: int, kernel: int, dilation: int) -> None:
-        padding = dilation * (kernel - 1) // 2
+    def __init__(
+        self, in_channels: int, out_channels: int, kernel: int | tuple[int, int], dilation: int
+    ) -> None:
+        kh, kw = (kernel, kernel) if isinstance(kernel, int) else kernel
+        padding = (dilation * (kh - 1) // 2, dilation * (kw - 1) // 2)
+        kernel = (kh, kw)
         super().__init__(
             nn.Conv2d(
                 in_channels, out_channels, kernel, padding=padding, dilation=dilation, bias=False
@@ -147,35 +151,39 @@ class LedFCN(nn.Module):
         )
 
 
-def _geometry_layers(model: nn.Module) -> list[tuple[int, int, int, int]]:
-    """(kernel, dilation, stride, padding) of every layer that changes the spatial geometry.
+def _geometry_layers(model: nn.Module, axis: int = -1) -> list[tuple[int, int, int, int]]:
+    """(kernel, dilation, stride, padding) of every layer that changes the spatial geometry, along
+    one image axis (-1: across, the width; 0: up and down, the height).
 
-    Walks the modules in registration order, which is the forward order for `LedFCN`. Kernels are
-    square in this package; the horizontal values are used.
+    Walks the modules in registration order, which is the forward order for `LedFCN`.
     """
     out = []
     for module in model.modules():
         if isinstance(module, nn.Conv2d | nn.MaxPool2d | nn.AvgPool2d):
             k, d, s, p = (
-                _first(getattr(module, name, 1))
+                _along(getattr(module, name, 1), axis)
                 for name in ("kernel_size", "dilation", "stride", "padding")
             )
             out.append((k, d, s, p))
     return out
 
 
-def _first(value: int | tuple[int, ...]) -> int:
-    return value[-1] if isinstance(value, tuple) else int(value)
+def _along(value: int | tuple[int, ...], axis: int) -> int:
+    return value[axis] if isinstance(value, tuple) else int(value)
 
 
-def receptive_field(model: nn.Module) -> tuple[int, int]:
-    """(rf_px, stride_px): the receptive field of one output cell and the output stride [px].
+def receptive_field(
+    model: nn.Module, axis: Literal["width", "height"] = "width"
+) -> tuple[int, int]:
+    """(rf_px, stride_px): the receptive field of one output cell and the output stride [px],
+    across the image (`axis="width"`) or up and down (`"height"`; they differ for layers whose
+    kernels are not square).
 
     Analytic, from the layers: each layer with effective kernel k_eff = d (k - 1) + 1 widens the
     field by (k_eff - 1) times the current jump, and multiplies the jump by its stride.
     """
     rf, jump = 1, 1
-    for k, d, s, _ in _geometry_layers(model):
+    for k, d, s, _ in _geometry_layers(model, -1 if axis == "width" else 0):
         rf += (d * (k - 1)) * jump
         jump *= s
     return rf, jump
@@ -188,8 +196,9 @@ def output_shape(model: nn.Module, W: int, H: int) -> tuple[int, int]:
     last partial cell (e.g. 90 px high at stride 4 gives 22 rows covering 88 px).
     """
     w, h = W, H
-    for k, d, s, p in _geometry_layers(model):
+    for k, d, s, p in _geometry_layers(model, -1):
         w = (w + 2 * p - d * (k - 1) - 1) // s + 1
+    for k, d, s, p in _geometry_layers(model, 0):
         h = (h + 2 * p - d * (k - 1) - 1) // s + 1
     return w, h
 
@@ -221,6 +230,10 @@ CPU_192X108_LAYERS: Final[tuple[LayerSpec, ...]] = (
 CPU_128X72_LAYERS: Final[tuple[LayerSpec, ...]] = (
     Conv(8), Conv(16), POOL, Conv(24), POOL, Conv(32), Conv(48), Conv(48),
 )  # fmt: skip
+# cpu_128x72 with the last three layers 1 high: the same 36 px field across, 12 px up and down.
+CPU_128X72_FLAT_LAYERS: Final[tuple[LayerSpec, ...]] = (
+    Conv(8), Conv(16), POOL, Conv(24), POOL, Conv(48, (1, 3)), Conv(64, (1, 3)), Conv(64, (1, 3)),
+)  # fmt: skip
 
 
 def build_paper(n_leds: int, **kw) -> LedFCN:
@@ -241,6 +254,10 @@ def build_cpu_128x72(n_leds: int, **kw) -> LedFCN:
     return LedFCN(CPU_128X72_LAYERS, n_leds, input_size=(128, 72), **kw)
 
 
+def build_cpu_128x72_flat(n_leds: int, **kw) -> LedFCN:
+    return LedFCN(CPU_128X72_FLAT_LAYERS, n_leds, input_size=(128, 72), **kw)
+
+
 def build_cpu_192x108(n_leds: int, **kw) -> LedFCN:
     return LedFCN(CPU_192X108_LAYERS, n_leds, input_size=(192, 108), **kw)
 
@@ -252,6 +269,7 @@ def build_cpu_320x180(n_leds: int, **kw) -> LedFCN:
 MODELS: dict[str, Callable[..., LedFCN]] = {
     "paper": build_paper,
     "cpu_128x72": build_cpu_128x72,
+    "cpu_128x72_flat": build_cpu_128x72_flat,
     "cpu_160x90": build_cpu_160x90,
     "cpu_192x108": build_cpu_192x108,
     "cpu_160x90_wide": build_cpu_160x90_wide,

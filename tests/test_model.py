@@ -38,9 +38,13 @@ def test_receptive_field_is_about_a_quarter_of_the_width(name: str) -> None:
     model = MODELS[name](4)
     W, H = model.input_size
     rf, stride = receptive_field(model)
-    print(f"{name}: input {W}x{H}, stride {stride}, rf {rf} px, params {count_parameters(model)}")
+    rf_height, _ = receptive_field(model, "height")
+    print(
+        f"{name}: input {W}x{H}, stride {stride}, rf {rf}x{rf_height} px, "
+        f"params {count_parameters(model)}"
+    )
     assert 0.2 <= rf / W <= 0.35
-    assert rf <= 0.55 * H  # not taller than about half the image
+    assert rf_height <= 0.55 * H  # not taller than about half the image
     assert stride == model.stride
 
 
@@ -84,23 +88,32 @@ def test_wide_variant_has_more_parameters_same_field() -> None:
     assert count_parameters(wide) > 3 * count_parameters(base)
 
 
-def test_receptive_field_matches_gradient_support() -> None:
-    """The analytic field equals the input span that reaches a central output cell."""
-    model = MODELS["cpu_160x90"](1, head_norm=False).eval()
+@pytest.mark.parametrize("name", ["cpu_160x90", "cpu_128x72_flat"])
+def test_receptive_field_matches_gradient_support(name: str) -> None:
+    """The analytic field equals the input span that reaches a central output cell, across and
+    up and down (they differ where the kernels are not square)."""
+    model = MODELS[name](1, head_norm=False).eval()
     # Positive weights keep every ReLU open and average pools spread the gradient over the whole
     # window (a max-pool routes it to one pixel); neither changes the field's extent.
-    for name, module in list(model.body.named_modules()):
+    for module_name, module in list(model.body.named_modules()):
         if isinstance(module, torch.nn.MaxPool2d):
-            parent = model.body.get_submodule(name.rsplit(".", 1)[0]) if "." in name else model.body
-            setattr(parent, name.rsplit(".", 1)[-1], torch.nn.AvgPool2d(2, 2))
+            parent, _, leaf = module_name.rpartition(".")
+            setattr(
+                model.body.get_submodule(parent) if parent else model.body,
+                leaf,
+                torch.nn.AvgPool2d(2, 2),
+            )
         if isinstance(module, torch.nn.Conv2d):
             torch.nn.init.constant_(module.weight, 0.01)
     image = torch.rand(1, 3, 128, 128, requires_grad=True)
     out = model(image)
     out[P_LOGIT][0, 16, 16].backward()
-    cols = torch.nonzero(image.grad.abs().sum(dim=(0, 1, 2)) > 0).flatten()
-    rf, _ = receptive_field(model)
-    assert int(cols.max() - cols.min() + 1) == rf
+    reached = image.grad.abs().sum(dim=(0, 1)) > 0  # (H, W)
+    cols = torch.nonzero(reached.any(dim=0)).flatten()
+    rows = torch.nonzero(reached.any(dim=1)).flatten()
+    assert int(cols.max() - cols.min() + 1) == receptive_field(model)[0]
+    assert int(rows.max() - rows.min() + 1) == receptive_field(model, "height")[0]
+    assert out[P_LOGIT].shape[1:] == tuple(reversed(output_shape(model, 128, 128)))
 
 
 def test_output_reads_by_attribute_and_key_and_selects() -> None:
