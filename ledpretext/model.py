@@ -151,30 +151,32 @@ class LedFCN(nn.Module):
         )
 
 
-def _geometry_layers(model: nn.Module, axis: int = -1) -> list[tuple[int, int, int, int]]:
+Axis = Literal["width", "height"]  # across the image, or up and down
+
+
+def _geometry_layers(model: nn.Module, axis: Axis = "width") -> list[tuple[int, int, int, int]]:
     """(kernel, dilation, stride, padding) of every layer that changes the spatial geometry, along
-    one image axis (-1: across, the width; 0: up and down, the height).
+    one image axis (PyTorch's pairs are (height, width)).
 
     Walks the modules in registration order, which is the forward order for `LedFCN`.
     """
+    index = 0 if axis == "height" else -1
     out = []
     for module in model.modules():
         if isinstance(module, nn.Conv2d | nn.MaxPool2d | nn.AvgPool2d):
             k, d, s, p = (
-                _along(getattr(module, name, 1), axis)
+                _along(getattr(module, name, 1), index)
                 for name in ("kernel_size", "dilation", "stride", "padding")
             )
             out.append((k, d, s, p))
     return out
 
 
-def _along(value: int | tuple[int, ...], axis: int) -> int:
-    return value[axis] if isinstance(value, tuple) else int(value)
+def _along(value: int | tuple[int, ...], index: int) -> int:
+    return value[index] if isinstance(value, tuple) else int(value)
 
 
-def receptive_field(
-    model: nn.Module, axis: Literal["width", "height"] = "width"
-) -> tuple[int, int]:
+def receptive_field(model: nn.Module, axis: Axis = "width") -> tuple[int, int]:
     """(rf_px, stride_px): the receptive field of one output cell and the output stride [px],
     across the image (`axis="width"`) or up and down (`"height"`; they differ for layers whose
     kernels are not square).
@@ -183,7 +185,7 @@ def receptive_field(
     field by (k_eff - 1) times the current jump, and multiplies the jump by its stride.
     """
     rf, jump = 1, 1
-    for k, d, s, _ in _geometry_layers(model, -1 if axis == "width" else 0):
+    for k, d, s, _ in _geometry_layers(model, axis):
         rf += (d * (k - 1)) * jump
         jump *= s
     return rf, jump
@@ -196,9 +198,9 @@ def output_shape(model: nn.Module, W: int, H: int) -> tuple[int, int]:
     last partial cell (e.g. 90 px high at stride 4 gives 22 rows covering 88 px).
     """
     w, h = W, H
-    for k, d, s, p in _geometry_layers(model, -1):
+    for k, d, s, p in _geometry_layers(model, "width"):
         w = (w + 2 * p - d * (k - 1) - 1) // s + 1
-    for k, d, s, p in _geometry_layers(model, 0):
+    for k, d, s, p in _geometry_layers(model, "height"):
         h = (h + 2 * p - d * (k - 1) - 1) // s + 1
     return w, h
 
