@@ -58,8 +58,9 @@ class AuditConfig:
     # least this high: an LED message's state, or mocap's "in view" of a frame (0.5: more likely
     # wrong than right). Above 0.5 because the fit's two classes model neither looks at an LED
     # the image does not show (they read like a dark one) nor a model's misses of a peer it could
-    # see; both only lean a right label toward "wrong" (docs/audits.md, "The flag threshold")
-    min_posterior: float = 0.95
+    # see; both only lean a right label toward "wrong" (docs/audits.md, "The flag threshold":
+    # 0.9 met the flip targets on 17 of 18 model/room pairs, 0.95 on 12)
+    min_posterior: float = 0.9
     flip_tta: bool = True  # heading and LED probabilities from the test-time flip (2 passes)
     min_presence_auc: float = 0.75  # the model must tell in-view frames this well (projection)
     min_calibration_offset: float = 0.02  # calibration offsets below this share of the width
