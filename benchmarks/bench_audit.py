@@ -583,7 +583,13 @@ def main() -> int:
     rule = ExclusionRule("score", 0.5, kinds=kinds, per_led=not args.whole_frames)
     entries = store.exclusion_entries(faulty.name, rule)
     rows = sorted({row for row, _ in entries})
-    report(name, minutes, args.folds, time.perf_counter() - started, leds, result, mocap, twin,
+    # What predicted the rows: fold models this run trained, given checkpoints or the stand-in.
+    models = (
+        "oracle" if args.oracle > 0
+        else f"{len(checkpoints)} given model(s)" if args.checkpoint
+        else f"{args.folds} fold model(s)"
+    )  # fmt: skip
+    report(name, minutes, models, time.perf_counter() - started, leds, result, mocap, twin,
            notes)  # fmt: skip
 
     # (d) with and without the exclusion list
@@ -639,11 +645,11 @@ def main() -> int:
     return 0
 
 
-def report(name, minutes, folds, elapsed, leds, result, mocap, clean, notes) -> None:
+def report(name, minutes, models, elapsed, leds, result, mocap, clean, notes) -> None:
     def rp(d: dict) -> str:
         return f"recall {d['recall']:.2f} ({d['hits']}/{d['truth']}), precision {d['precision']:.2f} ({d['hits']}/{d['found']})"
 
-    print(f"\nLabel-quality audit benchmark ({name}: {minutes:g}-min recording, {folds} fold(s), "
+    print(f"\nLabel-quality audit benchmark ({name}: {minutes:g}-min recording, {models}, "
           f"{elapsed / 60:.1f} min, torch threads {torch.get_num_threads()})")  # fmt: skip
     print(
         f"flipped LED labels (visible, facing; {FLIP_SHARE:.0%} injected): {rp(leds['led_label'])}"
