@@ -17,8 +17,9 @@ leaving their findings out of training help?
     row is predicted by a model that did not train on it (confident learning's cross-fitting);
     `--checkpoint` uses given models instead (a Table I Pretext, trained on other rooms);
     `--fold-init CKPT` makes the fold models fine-tunings of CKPT (measured: no better)
-(c) runs every audit and prints: recall and precision of the flipped labels on visible, facing LEDs
-    (and the recall on those the image shows: a hidden LED's label cannot be judged from images),
+(c) runs every audit and prints: recall and precision of the flipped labels on facing LEDs of
+    peers in view (and the recall on those the image shows, the visible LEDs: a hidden LED's label
+    cannot be judged from images),
     the clock offset against the injected one, the mocap dropouts found, and the findings on the
     clean twin (same predictions, since the frames are the same: every finding there is false)
 (d) trains again with the exported exclusion list (findings of the label kinds, `--exclude-kinds`,
@@ -652,11 +653,12 @@ def report(name, minutes, models, elapsed, leds, result, mocap, clean, notes) ->
     print(f"\nLabel-quality audit benchmark ({name}: {minutes:g}-min recording, {models}, "
           f"{elapsed / 60:.1f} min, torch threads {torch.get_num_threads()})")  # fmt: skip
     print(
-        f"flipped LED labels (visible, facing; {FLIP_SHARE:.0%} injected): {rp(leds['led_label'])}"
+        f"flipped LED labels (peer in view, LED facing the camera; {FLIP_SHARE:.0%} injected): "
+        f"{rp(leds['led_label'])}"
     )
     shown = leds["led_label_seen"]
     print(
-        f"  of the flips whose LED the image shows: recall {shown['recall']:.2f} "
+        f"  of the flips whose LED the image shows (the visible LEDs): recall {shown['recall']:.2f} "
         f"({shown['recall_hits']}/{shown['recall_truth']}), precision {shown['precision']:.2f}"
     )
     print(f"  on rows with held-out predictions: {rp(leds['led_label_held_out'])}")
