@@ -696,6 +696,12 @@ def report_training(listed: str, errors: dict, elapsed: float, rule: str) -> Non
     for where, models in errors.items():
         print(f"\ntraining without / with the exclusion list ({listed}: {rule}), {where}:")
         report_errors(models)
+        first = next(iter(models.values()))  # every model is measured on the same frames
+        if "n_unhidden" in first:
+            # A split whose peers are mostly hidden measures occlusion, not the labels (the
+            # twin's 2-minute split on seed 11: two thirds; docs/audits.md, step (d)).
+            print(f"  {first['n_visible']:.0f} frames in view, {first['n_unhidden']} of them with "
+                  "the peer at most 5% hidden")  # fmt: skip
         if verdict := list_verdict(models):
             print(f"  {verdict}")
 

@@ -54,3 +54,18 @@ def test_clean_twin_findings_count_the_led_messages_behind_the_rows(bench) -> No
     assert twin["hidden_peer"] == 1  # the peer is in view but not drawn: the model is right
     assert twin["led_messages"] == {"flagged": 1, "judged": 780}
     assert bench.clean_findings(found, truth)["led_messages"] == {"flagged": 0, "judged": 0}
+
+
+def test_the_training_report_says_how_many_frames_show_the_peer(bench, capsys) -> None:
+    def measured(**extra: float) -> dict[str, float]:
+        ci = {"E_uv_median_lo": 27.0, "E_uv_median_hi": 31.0, "E_psi_median_lo": 18.0}
+        return {**errors(29.0, 20.0), **ci, "E_psi_median_hi": 22.0, "led_auc": 0.9, **extra}
+
+    shown = {"n_visible": 335.0, "n_unhidden": 107}
+    unhidden = {"E_uv_median_unhidden": 25.0, "E_psi_median_unhidden": 17.0}
+    bench.report_training("1 frame", {"twin": {"without": measured(**shown, **unhidden)}}, 60, "r")
+    assert (
+        "335 frames in view, 107 of them with the peer at most 5% hidden" in capsys.readouterr().out
+    )
+    bench.report_training("1 frame", {"room": {"without": measured()}}, 60, "r")  # no truth file
+    assert "frames in view" not in capsys.readouterr().out
