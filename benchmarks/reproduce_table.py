@@ -65,6 +65,7 @@ SETTINGS = {
         lr=2e-3,
         wide=dict(input_width=160, epochs=1, ub_epochs=1, clamp="shifted"),
         shifted_from=0,
+        p_blur=3,
     ),
     "cpu": dict(
         train=(15.0, 15.0, 15.0),
@@ -92,6 +93,12 @@ SETTINGS = {
         # room (seed 304) 20.9, 29.8, 28.8 / 20.3, 23.2, 23.6 against 22.0, 32.7, 29.0 / 21.3,
         # 23.5, 22.6 from epoch 3 (docs/method.md, "The clamp of W").
         shifted_from=2,
+        # The Pretext's P_n smoothed by a 3x3 box of cells where it weighs the loss, in both
+        # stages: P then sits on the body, not on the lit LED the LED maps learned to read at
+        # P's own cell (docs/method.md, "Smoothing P_n in the loss"). Seeds 0, 1 after the second
+        # stage: 30.4, 23.4 -> 19.6, 16.5 px on the test room, 31.9, 24.6 -> 21.3, 16.2 on a
+        # second one (seed 304); heading 21.0, 20.2 -> 22.5, 21.1 deg.
+        p_blur=3,
     ),
     "full": dict(
         train=(60.0,) * 4,
@@ -104,6 +111,9 @@ SETTINGS = {
         lr=1e-3,
         wide=None,  # already at the paper's resolution
         shifted_from=0,  # not measured at this scale: the paper's relu throughout
+        # Not measured at this scale either: the paper's loss. The CPU's box covers 60 px of a
+        # 640-px image; in this network's 8-px cells that is `--p-blur 7`.
+        p_blur=1,
     ),
 }
 TRAIN_SEEDS = (101, 102, 103, 104)
@@ -187,6 +197,12 @@ def reusable(config: TrainConfig) -> bool:
     as_json = json.loads(json.dumps(to_dict(config)))
     default = json.loads(json.dumps(to_dict(TrainConfig())))
     return same_config(saved, as_json, default)
+
+
+def first_stage_suffix(shifted_from: int, p_blur: int) -> str:
+    """What a Pretext first stage's folder adds to `pretext_r<seed>` for the options that change
+    what it learns (a run of other options never reuses or overwrites another's folder)."""
+    return (f"_sf{shifted_from}" if shifted_from else "") + (f"_pb{p_blur}" if p_blur != 1 else "")
 
 
 def wide_stage(config: TrainConfig, wide: dict) -> TrainConfig:
@@ -309,6 +325,14 @@ def main() -> int:
         "CPU; 0 = relu throughout, the paper's)",
     )
     parser.add_argument(
+        "--p-blur",
+        type=int,
+        default=1,
+        help="the Pretext's P_n smoothed by a box of this many cells (odd) where it weighs the "
+        "loss, in both stages (LossConfig.p_blur; 1 = the paper's; docs/method.md, \"Smoothing "
+        'P_n in the loss")',
+    )
+    parser.add_argument(
         "--ema-decay",
         type=float,
         default=0.0,
@@ -333,7 +357,10 @@ def main() -> int:
         only_visible=name != "full",
     )
     shifted_from = s["shifted_from"] if args.shifted_from is None else args.shifted_from
-    first_suffix = f"_sf{shifted_from}" if shifted_from else ""
+    p_blur = s["p_blur"] if args.p_blur is None else args.p_blur
+    if p_blur < 1 or p_blur % 2 == 0:
+        parser.error(f"--p-blur must be an odd number of cells >= 1, got {p_blur}")
+    first_suffix = first_stage_suffix(shifted_from, p_blur)
     configs = [
         TrainConfig(
             data=data,
@@ -342,6 +369,7 @@ def main() -> int:
                 recipe_loss(),
                 kind=kind,  # type: ignore[arg-type]
                 shifted_from_epoch=shifted_from if kind == "pretext" else 0,
+                p_blur=p_blur if kind == "pretext" else 1,
             ),
             optim=OptimConfig(
                 epochs=epochs if kind == "pretext" else args.epochs or s["ub_epochs"],
@@ -406,6 +434,7 @@ def main() -> int:
         f"\nTable I ({name}, {args.builder or s['builder']}, {args.replicas} replicas, {epochs} epochs (Upperbound "
         f"{args.epochs or s['ub_epochs']}"
         + (f"; Pretext W shifted from epoch {shifted_from}" if shifted_from else "")
+        + (f"; Pretext P_n smoothed {p_blur}x{p_blur}" if p_blur != 1 else "")
         + f"){wide_note(wide)}, {elapsed / 60:.1f} min, "
         f"torch threads {torch.get_num_threads()}):\n"
     )
@@ -418,6 +447,7 @@ def main() -> int:
                 "seconds": elapsed,
                 "epochs": epochs,
                 "shifted_from": shifted_from,
+                "p_blur": p_blur,
                 "wide": wide,
             }
         )

@@ -72,6 +72,20 @@ def _entropy(p_n: Tensor) -> Tensor:
     return -(p_n * torch.log(p_n.clamp_min(1e-30))).sum(dim=(1, 2))
 
 
+def smooth_p(p_n: Tensor, size: int) -> Tensor:
+    """P_n (B, h, w) averaged over a `size` x `size` box of cells and renormalized to sum to one
+    per sample (the box is cut at the map's border). Since the box is symmetric,
+    `mapsum(smooth_p(P_n) * L) = mapsum(P_n * box(L))`: a peak on one cell pays the mean loss of
+    the cells around it. `size` 1 returns `p_n` itself."""
+    if size < 1 or size % 2 == 0:
+        raise ValueError(f"p_blur must be an odd number of cells >= 1, got {size}")
+    if size == 1:
+        return p_n
+    box = F.avg_pool2d(p_n[:, None], size, stride=1, padding=size // 2, count_include_pad=True)
+    box = box[:, 0]
+    return box / box.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
+
+
 def pretext_loss(
     out: ModelOutput,
     led_labels: Tensor,
@@ -88,6 +102,7 @@ def pretext_loss(
     sample_weight: Tensor | None = None,
     led_names: Sequence[str] | None = None,
     masked: MaskedLabels = "drop",
+    p_blur: int = 1,
 ) -> tuple[Tensor, Parts]:
     """The paper's loss L = (1/n) sum_l mapsum(BCE(L_l, y_l) * P_n * W_l), averaged over the batch.
 
@@ -120,6 +135,10 @@ def pretext_loss(
       to fire on lit LEDs long before P_n points anywhere (docs/method.md, "The MIL term").
       It does not involve P or Psi. 0 = the paper's loss.
     - `sample_weight` (B,) gives a weighted batch mean (e.g. to balance robots); default uniform.
+    - `p_blur` (odd, >= 1) smooths P_n by a `p_blur` x `p_blur` box before it weighs the cells
+      (`smooth_p`), in the paper's term and the auxiliary one: a cell then pays the mean loss of
+      its neighbourhood, and the LED maps learn over that neighbourhood, not only on P's peak
+      (docs/method.md, "Smoothing P_n in the loss"). 1 = the paper's loss.
 
     Parts: "pretext" (the paper's loss; `total` = "pretext" + led_aux * "led_aux"), "pretext/<led>"
     per LED (they sum to "pretext"), "led_aux" (the auxiliary term, unweighted), and free
@@ -142,6 +161,7 @@ def pretext_loss(
         led_logit, y[:, :, None, None].expand_as(led_logit), reduction="none"
     )
     p_n = normalize_p(out[P_LOGIT], out[P], p_norm, temperature=temperature)
+    p_w = smooth_p(p_n, p_blur)  # the cells' weights in the loss
     if not 0.0 <= heading_mix <= 1.0:
         raise ValueError(f"heading_mix must be in [0, 1], got {heading_mix}")
     W = led_weights(out[SIN], out[COS], azimuths, clamp)
@@ -153,9 +173,9 @@ def pretext_loss(
         mean_known = ((bce * known4).sum(dim=1) / count.clamp_min(1.0)).detach()  # (B, h, w)
         filled = torch.where(known4.bool(), bce, mean_known[:, None])
         any_known = mask.any(dim=1, keepdim=True).to(bce.dtype)  # (B, 1)
-        per_led = (filled * p_n[:, None] * W).sum(dim=(2, 3)) * any_known / n  # (B, n)
+        per_led = (filled * p_w[:, None] * W).sum(dim=(2, 3)) * any_known / n  # (B, n)
     elif masked == "drop":
-        per_led = (bce * p_n[:, None] * W).sum(dim=(2, 3)) * mask / n  # (B, n)
+        per_led = (bce * p_w[:, None] * W).sum(dim=(2, 3)) * mask / n  # (B, n)
     else:
         raise ValueError(f"masked must be 'impute' or 'drop', got {masked!r}")
 
@@ -167,7 +187,7 @@ def pretext_loss(
         raise ValueError(f"led_aux must be >= 0, got {led_aux}")
     aux = total.new_zeros(())
     if led_aux > 0:
-        aux_per_led = (bce * p_n.detach()[:, None]).sum(dim=(2, 3)) * mask  # (B, n)
+        aux_per_led = (bce * p_w.detach()[:, None]).sum(dim=(2, 3)) * mask  # (B, n)
         aux = (aux_per_led.sum(dim=1) / n * weight).sum()
         total = total + led_aux * aux
     if led_mil < 0 or not mil_sharpness > 0:

@@ -84,6 +84,9 @@ class LossConfig:
     # only take over once the relu run has left chance; model selection starts over there, since
     # the two losses differ in value (the shifted W keeps weight on LEDs that cannot be read).
     shifted_from_epoch: int = 0
+    # Pretext: P_n smoothed by a p_blur x p_blur box of cells where it weighs the loss (odd; 1 =
+    # the paper's loss; losses.smooth_p, docs/method.md, "Smoothing P_n in the loss").
+    p_blur: int = 1
 
 
 def clamp_at(config: LossConfig, epoch: int) -> Literal["relu", "shifted"]:
@@ -190,6 +193,10 @@ class TrainConfig:
             raise ConfigError(
                 f"must be in (0, 1], got {o.chance_ratio}", field="optim.chance_ratio"
             )
+        if self.loss.p_blur < 1 or self.loss.p_blur % 2 == 0:
+            raise ConfigError(
+                f"must be an odd number of cells >= 1, got {self.loss.p_blur}", field="loss.p_blur"
+            )
         for name in (
             "heading_start_epochs",
             "heading_ramp_epochs",
@@ -250,6 +257,7 @@ def compute_loss(
             mil_sharpness=config.mil_sharpness,
             led_names=led_names,
             masked=config.masked_labels,
+            p_blur=config.p_blur,
         )
     return upperbound_loss(
         out,

@@ -15,6 +15,7 @@ from ledpretext.losses import (
     led_weights,
     position_target,
     pretext_loss,
+    smooth_p,
     upperbound_loss,
 )
 from ledpretext.model import MODELS, ModelOutput
@@ -143,6 +144,39 @@ def test_pretext_loss_with_p_on_one_cell() -> None:
     assert torch.allclose(per_led, bce * W / 4, atol=1e-6)
     assert parts["pretext"].item() == pytest.approx(per_led.sum().item(), rel=1e-5)
     assert parts["p_n_max"].item() == pytest.approx(1.0, abs=1e-6)
+
+
+def test_smoothed_p_on_one_cell_pays_the_mean_loss_of_its_neighbourhood() -> None:
+    out, _ = maps(B=1)
+    i, j = 2, 3
+    p_logit = torch.full_like(out["p_logit"], -50.0)
+    p_logit[0, i, j] = 50.0
+    out = dataclasses.replace(out, p_logit=p_logit, p=torch.sigmoid(p_logit))
+    labels = torch.tensor([[1.0, 0.0, 1.0, 0.0]])
+    mask = torch.ones(1, 4, dtype=torch.bool)
+    total, parts = pretext_loss(out, labels, mask, AZ, p_blur=3)
+
+    bce = F.binary_cross_entropy_with_logits(
+        out["led_logit"][0], labels[0, :, None, None].expand(4, 5, 6), reduction="none"
+    )
+    W = led_weights(out["sin"], out["cos"], AZ, "relu")[0]
+    cell = (bce * W).sum(dim=0) / 4  # (h, w): the paper's loss of each cell
+    expected = cell[i - 1 : i + 2, j - 1 : j + 2].mean()
+    assert total.item() == pytest.approx(expected.item(), rel=1e-5)
+    # The diagnostics describe P_n itself, not its smoothed weights.
+    assert parts["p_n_max"].item() == pytest.approx(1.0, abs=1e-6)
+
+
+def test_smooth_p_keeps_mass_at_the_border_and_refuses_even_sizes() -> None:
+    p = torch.zeros(1, 5, 6)
+    p[0, 0, 0] = 1.0
+    s = smooth_p(p, 3)
+    assert s.sum().item() == pytest.approx(1.0)
+    assert torch.allclose(s[0, :2, :2], torch.full((2, 2), 0.25))  # the box cut at the corner
+    assert smooth_p(p, 1) is p
+    for bad in (0, 2, -1):
+        with pytest.raises(ValueError, match="odd"):
+            smooth_p(p, bad)
 
 
 def test_pretext_loss_sum_normalization_and_names() -> None:

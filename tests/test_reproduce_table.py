@@ -51,3 +51,16 @@ def test_wide_stage_switches_the_pretext_clamp_only(bench, tmp_path: Path) -> No
         )
         == ub
     )
+
+
+def test_the_second_stage_keeps_the_first_stages_smoothing_and_each_option_has_its_folder(
+    bench, tmp_path: Path
+) -> None:
+    assert bench.SETTINGS["cpu"]["p_blur"] == 3  # the recipe (docs/method.md, "Smoothing P_n")
+    first = first_stage("pretext", tmp_path / "pretext_r0")
+    first = dataclasses.replace(first, loss=dataclasses.replace(first.loss, p_blur=3))
+    second = bench.wide_stage(first, bench.SETTINGS["cpu"]["wide"])
+    assert second.loss.p_blur == 3
+    assert bench.first_stage_suffix(2, 3) == "_sf2_pb3"
+    assert bench.first_stage_suffix(2, 1) == "_sf2"  # the runs made before the option existed
+    assert bench.first_stage_suffix(0, 1) == ""

@@ -599,3 +599,12 @@ def test_the_clamp_switches_to_shifted_and_selection_starts_over(
     bad = tiny_config(tiny_recording, tmp_path / "bad", shifted_from_epoch=-1)
     with pytest.raises(ConfigError, match="shifted_from_epoch"):
         train(bad)
+
+
+@pytest.mark.parametrize("p_blur", [0, 2])
+def test_an_even_or_empty_p_blur_is_refused_before_any_frame_is_read(
+    tiny_recording: Path, tmp_path: Path, p_blur: int
+) -> None:
+    with pytest.raises(ConfigError, match="loss.p_blur"):
+        train(tiny_config(tiny_recording, tmp_path / "run", p_blur=p_blur))
+    assert not (tmp_path / "run" / "metrics.jsonl").exists()
