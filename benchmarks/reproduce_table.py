@@ -290,7 +290,7 @@ def wide_note(wide: dict | None) -> str:
     )
 
 
-def main() -> int:
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
@@ -327,10 +327,10 @@ def main() -> int:
     parser.add_argument(
         "--p-blur",
         type=int,
-        default=1,
+        default=None,
         help="the Pretext's P_n smoothed by a box of this many cells (odd) where it weighs the "
-        "loss, in both stages (LossConfig.p_blur; 1 = the paper's; docs/method.md, \"Smoothing "
-        'P_n in the loss")',
+        "loss, in both stages (LossConfig.p_blur; default: the setting's, 3 on the CPU; 1 = the "
+        'paper\'s loss; docs/method.md, "Smoothing P_n in the loss")',
     )
     parser.add_argument(
         "--ema-decay",
@@ -339,6 +339,11 @@ def main() -> int:
         help="weight averaging for both models (OptimConfig.ema_decay; 0 = off, the recipe: it "
         "did not help, docs/method.md)",
     )
+    return parser
+
+
+def main() -> int:
+    parser = build_parser()
     args = parser.parse_args()
     name = "quick" if args.quick else "full" if args.full else "cpu"
     s = SETTINGS[name]

@@ -64,3 +64,9 @@ def test_the_second_stage_keeps_the_first_stages_smoothing_and_each_option_has_i
     assert bench.first_stage_suffix(2, 3) == "_sf2_pb3"
     assert bench.first_stage_suffix(2, 1) == "_sf2"  # the runs made before the option existed
     assert bench.first_stage_suffix(0, 1) == ""
+
+
+def test_the_command_without_options_smooths_as_the_setting_says(bench) -> None:
+    args = bench.build_parser().parse_args([])
+    assert args.p_blur is None  # None: the setting's value (3 on the CPU), which Table I used
+    assert bench.build_parser().parse_args(["--p-blur", "1"]).p_blur == 1
