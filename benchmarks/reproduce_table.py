@@ -38,7 +38,7 @@ from ledpretext.evaluate import (
     table_one,
     write_results,
 )
-from ledpretext.losses import Clamp
+from ledpretext.losses import Clamp, check_p_blur
 from ledpretext.model import build_model
 from ledpretext.recording import Recording
 from ledpretext.synth import SynthConfig, generate
@@ -347,6 +347,12 @@ def main() -> int:
     args = parser.parse_args()
     name = "quick" if args.quick else "full" if args.full else "cpu"
     s = SETTINGS[name]
+    # Before anything is generated: a bad box would only fail in the training workers.
+    p_blur = s["p_blur"] if args.p_blur is None else args.p_blur
+    try:
+        check_p_blur(p_blur)
+    except ValueError as e:
+        parser.error(f"--p-blur: {e}")
     epochs = args.epochs or s["epochs"]
     out = args.out / name
     started = time.perf_counter()
@@ -362,9 +368,6 @@ def main() -> int:
         only_visible=name != "full",
     )
     shifted_from = s["shifted_from"] if args.shifted_from is None else args.shifted_from
-    p_blur = s["p_blur"] if args.p_blur is None else args.p_blur
-    if p_blur < 1 or p_blur % 2 == 0:
-        parser.error(f"--p-blur must be an odd number of cells >= 1, got {p_blur}")
     first_suffix = first_stage_suffix(shifted_from, p_blur)
     configs = [
         TrainConfig(

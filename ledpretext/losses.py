@@ -72,13 +72,18 @@ def _entropy(p_n: Tensor) -> Tensor:
     return -(p_n * torch.log(p_n.clamp_min(1e-30))).sum(dim=(1, 2))
 
 
+def check_p_blur(size: int) -> None:
+    """Refuse a box that has no centre cell (even) or no cells (< 1): ValueError."""
+    if size < 1 or size % 2 == 0:
+        raise ValueError(f"p_blur must be an odd number of cells >= 1, got {size}")
+
+
 def smooth_p(p_n: Tensor, size: int) -> Tensor:
     """P_n (B, h, w) averaged over a `size` x `size` box of cells and renormalized to sum to one
     per sample (the box is cut at the map's border). Since the box is symmetric,
     `mapsum(smooth_p(P_n) * L) = mapsum(P_n * box(L))`: a peak on one cell pays the mean loss of
     the cells around it. `size` 1 returns `p_n` itself."""
-    if size < 1 or size % 2 == 0:
-        raise ValueError(f"p_blur must be an odd number of cells >= 1, got {size}")
+    check_p_blur(size)
     if size == 1:
         return p_n
     box = F.avg_pool2d(p_n[:, None], size, stride=1, padding=size // 2, count_include_pad=True)

@@ -40,7 +40,7 @@ from ledpretext.checkpoint import (
 from ledpretext.configio import to_dict
 from ledpretext.data import DataConfig, FrameSet, led_layout, load_frames, split_rows
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
-from ledpretext.losses import flip_consistency, pretext_loss, upperbound_loss
+from ledpretext.losses import check_p_blur, flip_consistency, pretext_loss, upperbound_loss
 from ledpretext.metrics import heading_error, position_error
 from ledpretext.model import MODELS, LedFCN, ModelConfig, ModelOutput, build_model
 from ledpretext.recording import Recording
@@ -193,10 +193,10 @@ class TrainConfig:
             raise ConfigError(
                 f"must be in (0, 1], got {o.chance_ratio}", field="optim.chance_ratio"
             )
-        if self.loss.p_blur < 1 or self.loss.p_blur % 2 == 0:
-            raise ConfigError(
-                f"must be an odd number of cells >= 1, got {self.loss.p_blur}", field="loss.p_blur"
-            )
+        try:
+            check_p_blur(self.loss.p_blur)
+        except ValueError as e:
+            raise ConfigError(str(e), field="loss.p_blur") from None
         for name in (
             "heading_start_epochs",
             "heading_ramp_epochs",
