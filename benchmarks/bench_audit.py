@@ -61,14 +61,16 @@ from ledpretext.audit.leds import lone_visible
 from ledpretext.audit.predictions import predict_rows
 from ledpretext.audit.run import audit_recording
 from ledpretext.checkpoint import load_checkpoint
+from ledpretext.config import TrainConfig
 from ledpretext.configio import to_dict
 from ledpretext.data import DataConfig, SplitConfig, load_frames, split_index
 from ledpretext.evaluate import load_model, per_sample_table
 from ledpretext.metrics import summarize
+from ledpretext.predict import predict, resolve_device
 from ledpretext.recording import Recording
 from ledpretext.synth import FaultConfig, SynthConfig, generate
 from ledpretext.synth.generate import START_NS
-from ledpretext.train import TrainConfig, predict, resolve_device, train
+from ledpretext.train import train
 
 INJECTED_DELAY_S = 0.3
 LED_NAMES = ("bf", "bb", "tl", "tr")  # the synthetic RoboMaster's LEDs
@@ -137,10 +139,13 @@ def recipe(
     init_from: Path | None = None,
     epochs: int = 5,
 ):
-    """TrainConfig defaults (the project's recipe); a short setting shortens only what it must.
-    With `init_from`, a fine-tuning of that model: `epochs` epochs at a quarter of the recipe's
-    learning rate (a new room, not a new task: the weights should move, not start over)."""
+    """TrainConfig defaults (the cpu recipe, both stages); a short setting shortens only what it
+    must. With `init_from`, a fine-tuning of that model, one stage: `epochs` epochs at a quarter
+    of the recipe's learning rate (a new room, not a new task: the weights should move, not start
+    over)."""
     config = TrainConfig(run_dir=run_dir, seed=seed, progress=False, init_from=init_from)
+    if init_from is not None:
+        config.recipe = "none"
     config.data = dataclasses.replace(config.data, recordings=(recording,), exclude=exclude)
     if init_from is not None:
         config.optim = dataclasses.replace(
@@ -154,6 +159,8 @@ def recipe(
         config.optim = dataclasses.replace(
             config.optim, epochs=setting["epochs"], batch_size=setting["batch"], warmup_epochs=0.2
         )
+        if config.recipe != "none":
+            config.stage = ("wide.optim.epochs=1",)
     return config
 
 
@@ -282,7 +289,7 @@ def split_errors(
     geometry, and a split whose peer is mostly behind obstacles measures occlusion, not the
     labels (docs/audits.md)."""
     ckpt = load_checkpoint(checkpoint)
-    model, p_norm = load_model(ckpt, device)
+    model = load_model(ckpt, device)
     if split is None:
         data = DataConfig(test_recordings=(recording,))
     else:
@@ -291,9 +298,7 @@ def split_errors(
         frames = load_frames(
             [rec], data, "test", model.input_size, only_visible=False, progress=False
         )
-    table = per_sample_table(
-        frames, predict(model, frames, p_norm, device=device), ckpt.robot.led_names
-    )
+    table = per_sample_table(frames, predict(model, frames, device=device), ckpt.robot.led_names)
     summary = summarize(table, n_bootstrap=1000)
     truth_file = recording.with_name(recording.stem + ".truth.parquet")
     if truth_file.exists():

@@ -1,6 +1,6 @@
 """Does the calibration audit tell a camera's calibration error from the model's own offset?
 
-    python benchmarks/bench_calibration.py --checkpoint benchmarks/out/table/cpu/runs/pretext_r0/best.safetensors
+    python benchmarks/bench_calibration.py --checkpoint benchmarks/out/table/cpu/rooms-101-102-103-204-303/runs/pretext_r0/best.safetensors
 
 A Pretext model's P sits on the LED that faces the camera, not on the reference point, so its
 positions are off the projections by an amount that moves between rooms (docs/audits.md). This
@@ -24,9 +24,9 @@ import pandas as pd
 from ledpretext.audit import projection
 from ledpretext.audit.predictions import predict_rows, reference_offset
 from ledpretext.checkpoint import load_checkpoint
+from ledpretext.predict import resolve_device
 from ledpretext.recording import Recording
 from ledpretext.synth import FaultConfig, SynthConfig, generate
-from ledpretext.train import resolve_device
 
 
 def cases(args: argparse.Namespace) -> dict[str, Path]:

@@ -2,7 +2,7 @@
 predicted from the true image position, the error with that offset removed, and both by distance
 and by the side of the robot the camera sees (the true viewing heading).
 
-    python benchmarks/offsets.py benchmarks/out/table/cpu/runs/pretext_r0 [RUN ...] \
+    python benchmarks/offsets.py benchmarks/out/table/cpu/rooms-101-102-103-204-303/runs/pretext_r0 [RUN ...] \
         [--truth benchmarks/out/table/data/test_10min_seed303_led1s_obst4.truth.parquet]
 
 Reads each run's `eval/test/per_sample.parquet` (written by `ledpretext eval` and the Table I

@@ -280,17 +280,20 @@ def random_affine(
 
 @dataclass
 class AugmentConfig:
-    """Training augmentations; probabilities are per sample. Defaults follow the reference."""
+    """Training augmentations; probabilities are per sample. The defaults are the `cpu` recipe's:
+    flips and mild brightness. Hue jitter recolours the LEDs and the bumper, the very cues the
+    pretext reads, and rotations/translations slowed the start of learning (docs/method.md); the
+    reference code's values are given for each."""
 
     hflip_p: float = 0.5  # chance of a horizontal flip (mirrors u, negates psi, swaps LEDs)
-    affine_p: float = 1.0  # chance of a random rotation + translation (magnitude is random too)
+    affine_p: float = 0.0  # chance of a random rotation + translation (the reference: 1)
     max_rot_deg: float = 9.0  # rotation drawn from U[-x, x] [deg]
     max_translate: float = 0.1  # shift drawn from U[-x, x] times the image width / height
     color_p: float = 1.0  # chance of colour jitter (magnitude is random too)
-    brightness: float = 0.4  # brightness factor from U[1 - x, 1 + x]
+    brightness: float = 0.2  # brightness factor from U[1 - x, 1 + x] (the reference: 0.4)
     contrast: float = 0.0  # contrast factor from U[1 - x, 1 + x]; 0 = off (the reference: off)
     saturation: float = 0.0  # saturation factor from U[1 - x, 1 + x]; 0 = off (the reference: off)
-    hue: float = 0.2  # hue shift from U[-x, x] turns, x in [0, 0.5]
+    hue: float = 0.0  # hue shift from U[-x, x] turns, x in [0, 0.5] (the reference: 0.2)
     noise_p: float = 0.0  # chance of smooth grey noise (stand-in for the reference's simplex noise)
     noise_amplitude: float = 0.1  # noise strength drawn from U[0, x] (image values are in [0, 1])
 
@@ -380,6 +383,12 @@ def apply_augment(
     mirror_perm: Tensor | np.ndarray | None,
     generator: torch.Generator | None = None,
 ) -> dict[str, Tensor]:
-    """`apply` on a batch dict with `BATCH_KEYS`; other keys pass through unchanged."""
-    out = apply(cfg, AugBatch(*(batch[k] for k in BATCH_KEYS)), mirror_perm, generator)
-    return batch | dict(zip(BATCH_KEYS, out, strict=True))
+    """`apply` on a batch dict with `BATCH_KEYS`; other keys pass through unchanged. A batch
+    without pose labels (a Pretext run's: no u, v, psi, visible) is augmented the same way."""
+    images = batch["image"]
+    unknown = torch.full((len(images),), float("nan"), device=images.device)
+    defaults = {"u": unknown, "v": unknown, "psi": unknown,
+                "visible": torch.zeros(len(images), dtype=torch.bool, device=images.device)}  # fmt: skip
+    given = AugBatch(*(batch[k] if k in batch else defaults[k] for k in BATCH_KEYS))
+    out = apply(cfg, given, mirror_perm, generator)
+    return batch | {k: v for k, v in zip(BATCH_KEYS, out, strict=True) if k in batch}

@@ -13,7 +13,7 @@ import os
 import signal
 import threading
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +36,9 @@ class Checkpoint:
     robot: RobotDescription  # the LED layout the model was trained for
     epoch: int
     metrics: dict[str, Any]
+    # Where the weights come from: the recipe and stage of their run; for a shipped model also
+    # the command that made it and the git commit (`ledpretext.train.provenance`).
+    provenance: dict[str, Any] = field(default_factory=dict)
 
 
 def save_checkpoint(
@@ -45,6 +48,7 @@ def save_checkpoint(
     robot: RobotDescription,
     epoch: int,
     metrics: dict[str, Any] | None = None,
+    provenance: dict[str, Any] | None = None,
 ) -> Path:
     """Write atomically (temp file + rename), so a crash never leaves a half-written checkpoint."""
     path = Path(path)
@@ -55,6 +59,7 @@ def save_checkpoint(
         "robot": robot.to_json(),
         "epoch": str(epoch),
         "metrics": json.dumps(metrics or {}, default=_json_default),
+        "provenance": json.dumps(provenance or {}, default=_json_default),
     }
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
     tmp = path.with_name(path.name + ".tmp")
@@ -88,6 +93,7 @@ def load_checkpoint(path: Path) -> Checkpoint:
             robot=RobotDescription.from_json(header["robot"]),
             epoch=int(header["epoch"]),
             metrics=json.loads(header.get("metrics", "{}")),
+            provenance=json.loads(header.get("provenance", "{}")),
         )
     except (KeyError, ValueError, DescriptionError) as exc:
         raise CheckpointError(f"checkpoint header is incomplete or malformed: {exc}", path) from exc

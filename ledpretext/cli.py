@@ -8,6 +8,7 @@ from __future__ import annotations
 import functools
 import json
 import sys
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,13 +17,13 @@ from typing import Annotated, Any, Literal, Union
 import tyro
 
 from ledpretext.audit.run import AuditConfig
+from ledpretext.config import TrainConfig
 from ledpretext.configio import from_dict
 from ledpretext.errors import ConfigError, LedpretextError
 from ledpretext.evaluate import EvalConfig
 from ledpretext.io.h5 import H5ImportConfig
 from ledpretext.io.rerun_export import RerunExportConfig
 from ledpretext.synth import SynthConfig
-from ledpretext.train import TrainConfig
 
 Output = Annotated[Path, tyro.conf.arg(aliases=("-o",))]
 
@@ -59,17 +60,20 @@ Flat = tyro.conf.arg(name="")
 
 
 def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> None:
-    """Train a Pretext (LED labels only) or Upperbound (u, v, psi labels) model.
+    """Train a model through a recipe's stages (default: cpu, the Table I Pretext on a CPU).
 
-    `--config-file FILE` (first, a JSON TrainConfig as the dashboard's jobs write it) gives the
-    defaults; flags after it override them.
+    `--recipe NAME` picks the stages (cpu, cpu-upperbound, paper, or none for this config
+    alone); its first stage gives the flags' defaults, and each later stage changes some fields
+    (`--stage wide.optim.epochs=6` changes one). `--config-file FILE` (first, a JSON TrainConfig
+    as the dashboard's jobs write it) gives the defaults; flags after it override them.
 
     Args:
-        config: The training config.
+        config: The training config (the first stage's).
         exclude: Exclusion list of frames and LED labels to leave out of training and
             validation (as `ledpretext audit-export` writes it; same as --data.exclude).
     """
     from ledpretext.data import read_exclusions
+    from ledpretext.train import checked_plans
     from ledpretext.train import train as run_training
 
     if exclude is not None:
@@ -81,6 +85,15 @@ def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> 
         print(
             f"exclusion list {config.data.exclude}: {frames} frames and {len(listed) - frames} "
             f"LED labels of {', '.join(names)}"
+        )
+    plans = checked_plans(config)
+    for plan in plans:
+        c = plan.config
+        size = f" at input width {c.model.input_width}" if c.model.input_width else ""
+        print(
+            f"stage {plan.index + 1}/{len(plans)} {plan.name}: {c.loss.kind}, "
+            f"{c.optim.epochs} epochs, {c.model.builder}{size}, lr {c.optim.lr:g} "
+            f"({plan.summary})"
         )
     best = run_training(config)
     print(f"best checkpoint: {best}")
@@ -238,23 +251,51 @@ CONFIG_FILES: dict[str, type] = {"train": TrainConfig, "eval": EvalConfig}
 def with_config_file(
     argv: list[str], commands: dict[str, Callable[..., Any]] = COMMANDS
 ) -> tuple[dict[str, Callable[..., Any]], list[str]]:
-    """`commands` with the config of `argv`'s sub-command defaulting to `--config-file`'s content."""
-    if len(argv) < 3 or argv[0] not in CONFIG_FILES or argv[1] != "--config-file":
+    """`commands` with the config of `argv`'s sub-command defaulting to `--config-file`'s content,
+    and for `train`, to the first stage of the recipe `--recipe` names."""
+    if not argv or argv[0] not in CONFIG_FILES:
         return commands, argv
-    command, path = argv[0], Path(argv[2])
-    try:
-        data = json.loads(path.read_text())
-    except (OSError, ValueError) as exc:
-        raise ConfigError(f"cannot read {path}: {exc}", field="--config-file") from exc
-    config = from_dict(CONFIG_FILES[command], data)
+    command, rest, config = argv[0], argv[1:], None
+    if len(rest) >= 2 and rest[0] == "--config-file":
+        path = Path(rest[1])
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise ConfigError(f"cannot read {path}: {exc}", field="--config-file") from exc
+        config = from_dict(CONFIG_FILES[command], data)
+        rest = rest[2:]
+    recipe = _flag_value(rest, "--recipe")
+    if command == "train" and recipe is not None:
+        from ledpretext.recipes import first_stage
+
+        config = first_stage(recipe, config if config is not None else TrainConfig())
+    if config is None:
+        return commands, argv
     return commands | {command: functools.partial(commands[command], config=config)}, [
         command,
-        *argv[3:],
+        *rest,
     ]
+
+
+def _flag_value(args: list[str], flag: str) -> str | None:
+    """The value of `flag` in `args` (`--flag VALUE` or `--flag=VALUE`; the last one wins)."""
+    value = None
+    for k, arg in enumerate(args):
+        if arg == flag and k + 1 < len(args):
+            value = args[k + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.split("=", 1)[1]
+    return value
+
+
+def _one_line_warning(message, category, filename, lineno, file=None, line=None) -> None:  # noqa: ANN001
+    """A warning as one line naming what it is about, not Python's two lines quoting source."""
+    print(f"warning: {message}", file=file or sys.stderr)
 
 
 def main(argv: list[str] | None = None, commands: dict[str, Callable[..., Any]] = COMMANDS) -> int:
     """Run one sub-command of `commands` (the dashboard's `app.cli` adds serve and render-video)."""
+    warnings.showwarning = _one_line_warning
     try:
         commands, args = with_config_file(list(sys.argv[1:] if argv is None else argv), commands)
         tyro.extras.subcommand_cli_from_dict(commands, args=args, prog="ledpretext")

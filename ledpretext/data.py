@@ -44,9 +44,13 @@ class DataConfig:
     val_recordings: tuple[Path, ...] = ()
     test_recordings: tuple[Path, ...] = ()
     split: SplitConfig = field(default_factory=SplitConfig)
-    # Train on frames where the peer is in the image only (a mocap filter: *that* it is in view,
-    # never where). The CPU recipe's default (docs/method.md); False = all frames, as the paper.
-    only_visible: bool = True
+    # Train the Upperbound on frames with the peer in the image only (a motion-capture filter; a
+    # Pretext run refuses it: it uses no pose label). False = every frame, as the paper.
+    only_visible: bool = False
+    # Pretext batches are pairs: each frame with the frame of the same camera within this many
+    # seconds whose LED labels differ most (`contrast_partners`); None = three LED periods as the
+    # labels show them; 0 = frames drawn one by one.
+    pair_window_s: float | None = None
     # Black out the camera robot's own barrel, as the reference code does (rows 280-360, cols
     # 270-370 at 640x360), as fractions of the image (x0, y0, x1, y1); None keeps the image whole.
     self_mask: tuple[float, float, float, float] | None = (270 / 640, 280 / 360, 370 / 640, 1.0)
@@ -80,6 +84,10 @@ class DataConfig:
                 raise ConfigError(f"must be in [0, 1), got {value}", field=f"data.split.{name}")
         if s.val_share + s.test_share >= 1:
             raise ConfigError("val_share + test_share must be < 1", field="data.split")
+        if self.pair_window_s is not None and self.pair_window_s < 0:
+            raise ConfigError(
+                f"must be >= 0 (or none), got {self.pair_window_s}", field="data.pair_window_s"
+            )
         for path in self.all_recordings():
             if not Path(path).is_file():
                 raise ConfigError(f"no such recording: {path}", field="data.recordings")
@@ -250,22 +258,38 @@ def load_exclusions(
     return Exclusions(frames, labels)
 
 
+# Index columns that carry no motion-capture information: where a frame is in the file, when
+# it was taken, by which camera of which peer, and the LED states. A Pretext run's frames keep
+# only these (`load_frames(pose=False)`), so no pose label can reach its training or selection.
+LED_ONLY_COLUMNS: tuple[str, ...] = (
+    "row", "t_ns", "frame", "camera", "peer", "jpeg_offset", "jpeg_length", "chunk_offset",
+    "chunk_jpeg_offset", "led_age_s", "split", "recording", "image_width", "image_height",
+)  # fmt: skip
+
+
 @dataclass
 class FrameSet:
-    """Frames of one split decoded at the model's input size, with their labels."""
+    """Frames of one split decoded at the model's input size, with their labels.
+
+    The pose fields are None for frames loaded without pose labels (`load_frames(pose=False)`).
+    """
 
     images: torch.Tensor  # (N, 3, H, W) uint8 RGB
     leds: torch.Tensor  # (N, n) float 0/1 LED states of the peer
     led_mask: torch.Tensor  # (N, n) bool: LED state known
-    u: torch.Tensor  # (N,) float, input-image pixels (NaN where not projectable)
-    v: torch.Tensor
-    psi: torch.Tensor  # (N,) rad
-    visible: torch.Tensor  # (N,) bool
-    facing: torch.Tensor  # (N, n) bool
+    u: torch.Tensor | None  # (N,) float, input-image pixels (NaN where not projectable)
+    v: torch.Tensor | None
+    psi: torch.Tensor | None  # (N,) rad
+    visible: torch.Tensor | None  # (N,) bool
+    facing: torch.Tensor | None  # (N, n) bool
     table: pd.DataFrame  # the index rows, with `recording` and `split` columns
 
     def __len__(self) -> int:
         return len(self.images)
+
+    @property
+    def has_pose(self) -> bool:
+        return self.u is not None
 
 
 def led_layout(recordings: Sequence[Recording]) -> RobotDescription:
@@ -318,8 +342,10 @@ def split_rows(
     split: Split,
     *,
     only_visible: bool | None = None,
+    pose: bool = True,
 ) -> list[tuple[Recording, pd.DataFrame]]:
-    """Per recording, the index rows of one split that `load_frames` decodes (nothing decoded)."""
+    """Per recording, the index rows of one split that `load_frames` decodes (nothing decoded);
+    with `pose=False` only the `LED_ONLY_COLUMNS` and the LED labels."""
     # Reviewed-bad labels would also steer model selection, so validation leaves them out too;
     # the test split is the measurement and keeps every frame and label.
     names = led_layout(recordings).led_names if config.exclude is not None else ()
@@ -342,8 +368,14 @@ def split_rows(
         part["recording"] = str(rec.path)
         part["image_width"] = part["camera"].map(lambda c, r=rec: r.cameras[c].width)
         part["image_height"] = part["camera"].map(lambda c, r=rec: r.cameras[c].height)
+        if not pose:
+            part = part[[c for c in part.columns if _led_only(c)]]
         tables.append((rec, part))
     return tables
+
+
+def _led_only(column: str) -> bool:
+    return column in LED_ONLY_COLUMNS or (column.startswith("led_") and column != "led_age_s")
 
 
 def load_frames(
@@ -353,11 +385,15 @@ def load_frames(
     size: tuple[int, int],
     *,
     only_visible: bool | None = None,
+    pose: bool = True,
     progress: bool = True,
 ) -> FrameSet:
-    """Decode the frames of one split from all recordings at `size` (W, H)."""
+    """Decode the frames of one split from all recordings at `size` (W, H); `pose=False` leaves
+    every motion-capture column out (a Pretext run's frames)."""
+    if not pose and (config.only_visible if only_visible is None else only_visible):
+        raise ConfigError("frames without pose labels cannot be filtered by visibility")
     layout = led_layout(recordings)
-    tables = split_rows(recordings, config, split, only_visible=only_visible)
+    tables = split_rows(recordings, config, split, only_visible=only_visible, pose=pose)
     n = sum(len(part) for _, part in tables)
     width, height = size
     images = np.zeros((n, height, width, 3), np.uint8)
@@ -380,6 +416,19 @@ def frameset_from_table(
     """Labels scaled to the decoded image size; the index holds them at the camera's size."""
     n = len(table)
     names = layout.led_names
+    if n and "u" not in table.columns:  # loaded without pose labels
+        leds = np.stack([table[f"led_{k}"].to_numpy() for k in names], 1).astype(np.float32)
+        return FrameSet(
+            images=torch.from_numpy(images).permute(0, 3, 1, 2).contiguous(),
+            leds=torch.from_numpy(np.clip(leds, 0, 1)),
+            led_mask=torch.from_numpy(leds >= 0),
+            u=None,
+            v=None,
+            psi=None,
+            visible=None,
+            facing=None,
+            table=table,
+        )
     if n:
         leds = np.stack([table[f"led_{k}"].to_numpy() for k in names], 1).astype(np.float32)
         facing = np.stack([table[f"facing_{k}"].to_numpy() for k in names], 1).astype(bool)
@@ -405,3 +454,70 @@ def frameset_from_table(
         facing=torch.from_numpy(facing),
         table=table,
     )
+
+
+def led_period_s(table: pd.DataFrame, led_names: Sequence[str]) -> float | None:
+    """The median time [s] a frame stream's LED labels stay the same (the LED re-randomization
+    period, as the labels show it), over every (recording, camera, peer) stream; None when no
+    label changes."""
+    runs: list[np.ndarray] = []
+    labels = table[[f"led_{k}" for k in led_names]].to_numpy()
+    keys = [c for c in ("recording", "camera", "peer") if c in table.columns]
+    for _, group in table.groupby(keys, sort=False) if keys else [(None, table)]:
+        order = np.argsort(group["t_ns"].to_numpy(), kind="stable")
+        t = group["t_ns"].to_numpy()[order] * 1e-9
+        lab = labels[table.index.get_indexer(group.index)][order]
+        change = np.flatnonzero((lab[1:] != lab[:-1]).any(axis=1)) + 1
+        if len(change) > 1:
+            runs.append(np.diff(t[change]))
+    if not runs:
+        return None
+    return float(np.median(np.concatenate(runs)))
+
+
+def contrast_partners(table: pd.DataFrame, led_names: Sequence[str], window_s: float) -> np.ndarray:
+    """(N,) for each row of `table`, the row of the same camera and peer within `window_s`
+    seconds whose known LED labels differ from its own in the most LEDs (the nearest in time
+    among equals); -1 where no frame in the window differs in any LED.
+
+    Two frames a few seconds apart show nearly the same scene: in a batch of such pairs, what
+    an LED map would learn from the background cancels between the two frames, and the LED is
+    what changed (`losses.contrastive_mil`). Uses timestamps and LED labels only.
+    """
+    n = len(table)
+    partner = np.full(n, -1, dtype=np.int64)
+    if n == 0 or window_s <= 0:
+        return partner
+    labels = table[[f"led_{k}" for k in led_names]].to_numpy()
+    keys = [c for c in ("recording", "camera", "peer") if c in table.columns]
+    positions = np.arange(n)
+    for _, group in table.groupby(keys, sort=False) if keys else [(None, table)]:
+        rows = positions[table.index.get_indexer(group.index)]
+        rows = rows[np.argsort(table["t_ns"].to_numpy()[rows], kind="stable")]
+        t = table["t_ns"].to_numpy()[rows] * 1e-9
+        lab = labels[rows]
+        best_diff = np.zeros(len(rows), dtype=np.int64)
+        best_gap = np.full(len(rows), np.inf)
+        best = np.full(len(rows), -1, dtype=np.int64)
+        offset = 1
+        while offset < len(rows):
+            ahead = t[offset:] - t[:-offset]  # gap from row i to row i + offset
+            if not (ahead <= window_s).any():
+                break
+            for i, j, gap in (
+                (np.arange(len(rows) - offset), np.arange(offset, len(rows)), ahead),
+                (np.arange(offset, len(rows)), np.arange(len(rows) - offset), ahead),
+            ):
+                known = (lab[i] >= 0) & (lab[j] >= 0)
+                diff = ((lab[i] != lab[j]) & known).sum(axis=1)
+                better = (gap <= window_s) & (
+                    (diff > best_diff[i]) | ((diff == best_diff[i]) & (gap < best_gap[i]))
+                )
+                better &= diff > 0
+                best_diff[i[better]] = diff[better]
+                best_gap[i[better]] = gap[better]
+                best[i[better]] = j[better]
+            offset += 1
+        found = best >= 0
+        partner[rows[found]] = rows[best[found]]
+    return partner

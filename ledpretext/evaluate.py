@@ -48,8 +48,8 @@ class EvalConfig:
             raise ConfigError(f"must be >= 1, got {self.bootstrap}", field="bootstrap")
 
 
-def load_model(ckpt: Checkpoint, device: torch.device | str = "cpu") -> tuple[LedFCN, str]:
-    """Rebuild the network a checkpoint was trained with; returns it and its P normalization."""
+def load_model(ckpt: Checkpoint, device: torch.device | str = "cpu") -> LedFCN:
+    """Rebuild the network a checkpoint was trained with, its weights loaded, in eval mode."""
     try:
         model_cfg = from_dict(ModelConfig, ckpt.config["model"], prefix="model.")
     except Exception as exc:
@@ -64,8 +64,7 @@ def load_model(ckpt: Checkpoint, device: torch.device | str = "cpu") -> tuple[Le
         raise CheckpointError(
             f"weights do not fit architecture {model_cfg.builder!r}: {' '.join(first)}", ckpt.path
         ) from exc
-    p_norm = ckpt.config.get("loss", {}).get("p_norm", "softmax")
-    return model.to(device).eval(), p_norm
+    return model.to(device).eval()
 
 
 def per_sample_table(
@@ -90,6 +89,7 @@ def per_sample_table(
             "u_pred": pred["u"] * sx,
             "v_pred": pred["v"] * sy,
             "psi_pred": pred["psi"],
+            "presence": pred["presence"] if "presence" in pred else np.full(len(t), np.nan),
         }
     )
     out["E_uv"] = position_error(
@@ -108,7 +108,7 @@ def per_sample_table(
 
 def evaluate(config: EvalConfig) -> dict:
     """Evaluate a checkpoint; writes per_sample.parquet and summary.json, returns the summary."""
-    from ledpretext.train import predict, resolve_device
+    from ledpretext.predict import predict, resolve_device
 
     config.validate()
     ckpt = load_checkpoint(config.checkpoint)
@@ -120,7 +120,7 @@ def evaluate(config: EvalConfig) -> dict:
         for robot in rec.robots.values():
             check_led_layout(ckpt, robot, rec.path)
     device = resolve_device(config.device)
-    model, p_norm = load_model(ckpt, device)
+    model = load_model(ckpt, device)
     split_cfg, split = eval_split(recordings, data_cfg, config.split)
     frames = load_frames(
         recordings, split_cfg, split, model.input_size, only_visible=False, progress=config.progress
@@ -128,7 +128,7 @@ def evaluate(config: EvalConfig) -> dict:
     if not bool(frames.visible.any()):
         names = ", ".join(str(p) for p in paths)
         raise RecordingError(f"no frame with a visible peer in the {config.split} split of {names}")
-    pred = predict(model, frames, p_norm, device=device, refine=config.refine, flip_mirror=mirror)
+    pred = predict(model, frames, device=device, refine=config.refine, flip_mirror=mirror)
     table = per_sample_table(frames, pred, ckpt.robot.led_names)
     summary = summarize(table, n_bootstrap=config.bootstrap)
     summary |= {

@@ -15,12 +15,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor
 
-from ledpretext.model import COS, LED_LOGIT, P_LOGIT, SIN, ModelOutput, P
-from ledpretext.readout import PNorm, Stride, normalize_p, stride_pair
+from ledpretext.model import COS, LED_LOGIT, P_LOGIT, SIN, ModelOutput
+from ledpretext.readout import Stride, normalize_p, stride_pair
 
 Clamp = Literal["relu", "shifted"]
-HeadingWeight = Literal["pred", "detached", "target"]
-MaskedLabels = Literal["impute", "drop"]
 Parts = dict[str, Tensor]
 
 # Added to every clamped LED weight before normalizing over LEDs. It keeps W defined where every
@@ -91,6 +89,39 @@ def smooth_p(p_n: Tensor, size: int) -> Tensor:
     return box / box.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
 
 
+def uninformed_bce(led_logit: Tensor, prior: Tensor) -> Tensor:
+    """The BCE a prediction pays on average when its label is drawn from the prior (n,): what a
+    cell whose LED map knows nothing of the LED pays for being confident. For a logit z it is
+    `prior softplus(-z) + (1 - prior) softplus(z)`, ln 2 at z = 0 and growing with |z|."""
+    q = prior.to(led_logit).reshape(1, -1, 1, 1)
+    return q * F.softplus(-led_logit) + (1.0 - q) * F.softplus(led_logit)
+
+
+def contrastive_mil(
+    led_logit: Tensor, led_labels: Tensor, led_mask: Tensor, pairs: int, sharpness: float
+) -> Tensor:
+    """Multiple-instance term on pairs of frames: rows [0, pairs) of the batch are paired with
+    rows [pairs, 2 pairs) (the same camera a few seconds apart, `data.contrast_partners`).
+
+    Each LED map is pooled over its image with a normalized log-sum-exp of sharpness r (a soft
+    maximum: "somewhere in this image LED l is on"). Where the pair's labels of LED l differ, the
+    pooled logit of the frame whose label is on must exceed the other's:
+    `softplus(-(pool_on - pool_off))`, averaged over those (pair, LED) entries. The two frames
+    show nearly the same scene, so the background's contribution to both pools cancels and only
+    what changed between them, the LED, can lower the term; in a pair without the peer in view
+    nothing can, and its gradients on the same background cancel instead of teaching the map to
+    fire on it. Moves neither P nor Psi.
+    """
+    cells = led_logit[: 2 * pairs].flatten(2)  # (2 pairs, n, h w)
+    pooled = (torch.logsumexp(sharpness * cells, dim=2) - math.log(cells.shape[2])) / sharpness
+    diff = led_labels[:pairs] - led_labels[pairs : 2 * pairs]  # +1: the first frame's is on
+    use = led_mask[:pairs] & led_mask[pairs : 2 * pairs] & (diff != 0)
+    if not bool(use.any()):
+        return led_logit.sum() * 0.0  # keeps the graph
+    margin = diff * (pooled[:pairs] - pooled[pairs : 2 * pairs])
+    return F.softplus(-margin)[use].mean()
+
+
 def pretext_loss(
     out: ModelOutput,
     led_labels: Tensor,
@@ -98,57 +129,48 @@ def pretext_loss(
     azimuths: Tensor | np.ndarray | Sequence[float],
     *,
     clamp: Clamp = "relu",
-    p_norm: PNorm = "softmax",
-    temperature: float = 1.0,
-    heading_mix: float = 1.0,
+    led_prior: Tensor | Sequence[float] | None = None,
     led_aux: float = 0.0,
+    led_uniform: float = 0.0,
     led_mil: float = 0.0,
     mil_sharpness: float = 4.0,
-    sample_weight: Tensor | None = None,
-    led_names: Sequence[str] | None = None,
-    masked: MaskedLabels = "drop",
+    pairs: int = 0,
     p_blur: int = 1,
+    led_names: Sequence[str] | None = None,
 ) -> tuple[Tensor, Parts]:
-    """The paper's loss L = (1/n) sum_l mapsum(BCE(L_l, y_l) * P_n * W_l), averaged over the batch.
+    """The paper's loss L = (1/n) sum_l mapsum(BCE(L_l, y_l) * P_n * W_l), averaged over the batch,
+    with the recipe's additions (each off by default, which is the paper's loss).
 
     - `led_labels` (B, n) in {0, 1}; `led_mask` (B, n) bool, False for unknown labels (masked
-      labels may hold NaN). With `masked="drop"` (default) its term is 0, so a cell whose Psi
-      points at the unknown LED has the lowest loss: Psi and P are pulled toward it, frame by
-      frame. With `"impute"` its BCE is, per cell, the mean BCE of the frame's known labels
-      there, without gradient: its LED map learns nothing and in W it weighs like an average
-      LED. Step (d) of docs/audits.md measured both on fine-tunings with an exclusion list: no
-      difference beyond the seeds' spread. A frame without any known label adds nothing.
-    - BCE is computed from the logits (stable where sigmoid saturates).
-    - P_n from `normalize_p(p_norm)`; W from `led_weights(clamp)`. Both carry gradients: the model
-      lowers the loss by putting P_n where the LEDs are predictable and Psi where the LEDs it
-      predicts well face the camera.
-    - `heading_mix` in [0, 1] blends W from uniform (1/n for every LED: position only, Psi gets no
-      gradient) to the cosine weights (1, the paper's loss). The training schedule ramps it up
-      after the position map has found the robot (docs/method.md, "Position first, heading
-      second"): with cosine weights from the start, a heading map that starts out constant weighs
-      one or two LEDs everywhere, the other LED maps never learn, and neither P nor Psi can leave
-      chance.
+      labels may hold NaN). A masked label's term is 0. BCE is computed from the logits.
+    - P_n is the spatial softmax of P's logits; W from `led_weights(clamp)`. Both carry
+      gradients: the model lowers the loss by putting P_n where the LEDs are predictable and Psi
+      where the LEDs it predicts well face the camera.
+    - `led_prior` (n,), the share of frames with each LED on: P and Psi then see each cell's BCE
+      minus `uninformed_bce` of the same prediction (detached), i.e. how much better than its own
+      confidence would pay for a random label the cell reads the LED. Without it, LED maps that
+      know nothing yet are most confident on the salient robot, whose cells then cost more than
+      the bland background: P is pushed off the robot, the LED maps are trained where P points,
+      and the loss stays at chance (docs/method.md, "Why the pretext sat at chance"). The LED
+      maps' own gradient is the paper's either way.
     - `led_aux` >= 0 adds `led_aux * mean_l mapsum(BCE_l * sg(P_n))`: every LED map learns where
-      P_n points, whatever W says. P_n is detached, so the term moves neither P nor Psi. Without
-      it, W computed from a heading map that starts out nearly constant weighs one LED
-      everywhere, the other LED maps never learn, and Psi never turns toward them: the heading
-      stays constant (docs/method.md, "The auxiliary LED term"). 0 = the paper's loss.
-    - `led_mil` >= 0 adds `led_mil * mean_l BCE(LSE_r(L_l), y_l)`: each LED map pooled over the
-      image with a log-sum-exp of sharpness r = `mil_sharpness` (a soft maximum: "somewhere in
-      this image LED l is on") against the frame's label, multiple-instance learning from the
-      same LED labels. Its gradient goes to the few cells that respond most, so the LED maps learn
-      to fire on lit LEDs long before P_n points anywhere (docs/method.md, "The MIL term").
-      It does not involve P or Psi. 0 = the paper's loss.
-    - `sample_weight` (B,) gives a weighted batch mean (e.g. to balance robots); default uniform.
-    - `p_blur` (odd, >= 1) smooths P_n by a `p_blur` x `p_blur` box before it weighs the cells
+      P_n points, whatever W says (a heading map that starts out constant weighs one LED
+      everywhere, and the other LED maps would never learn). Moves neither P nor Psi.
+    - `led_uniform` >= 0 adds `led_uniform * mean_l mean_cells BCE_l`: every cell's LED map is
+      trained toward the frame's labels, so where it cannot read the LED it learns to say 1/2
+      instead of being confident by accident; with `led_prior` such a cell would draw P, and the
+      presence score reads the maps' confidence. Moves neither P nor Psi.
+    - `led_mil` >= 0 adds `led_mil * contrastive_mil(...)` over the batch's first `2 pairs` rows,
+      which are `pairs` pairs of frames: the LED maps learn to fire on a lit LED before P points
+      anywhere. Moves neither P nor Psi.
+    - `p_blur` (odd, >= 1) smooths P_n by a `p_blur` x `p_blur` box where it weighs the cells
       (`smooth_p`), in the paper's term and the auxiliary one: a cell then pays the mean loss of
-      its neighbourhood, and the LED maps learn over that neighbourhood, not only on P's peak
-      (docs/method.md, "Smoothing P_n in the loss"). 1 = the paper's loss.
+      its neighbourhood, and the LED maps learn over that neighbourhood, not only on P's peak.
 
-    Parts: "pretext" (the paper's loss; `total` = "pretext" + led_aux * "led_aux"), "pretext/<led>"
-    per LED (they sum to "pretext"), "led_aux" (the auxiliary term, unweighted), and free
-    diagnostics: "p_n_entropy" [nats] and "p_n_max" (mean peak mass of P_n; localization),
-    "led_bce_map" (unweighted BCE over all cells: how predictable LEDs are anywhere).
+    Parts: "pretext" (the paper's loss, whatever the additions; model selection and the restart
+    test read it), "pretext/<led>" per LED (they sum to "pretext"), "led_aux", "led_uniform",
+    "led_mil" (the terms, unweighted), and diagnostics: "p_n_entropy" [nats], "p_n_max" (mean peak mass of
+    P_n), "led_bce_map" (unweighted BCE over all cells: how predictable LEDs are anywhere).
     """
     led_logit = out[LED_LOGIT]
     B, n, _, _ = led_logit.shape
@@ -160,101 +182,55 @@ def pretext_loss(
     azimuths = _as_tensor(azimuths, led_logit)
     if azimuths.numel() != n:
         raise ValueError(f"got {azimuths.numel()} LED azimuths for {n} LED maps")
+    if min(led_aux, led_uniform, led_mil) < 0 or not mil_sharpness > 0:
+        raise ValueError(
+            f"need led_aux, led_uniform, led_mil >= 0 and mil_sharpness > 0; got {led_aux}, "
+            f"{led_uniform}, {led_mil}, {mil_sharpness}"
+        )
+    if not 0 <= 2 * pairs <= B:
+        raise ValueError(f"{pairs} pairs do not fit a batch of {B}")
     mask = led_mask.to(torch.bool)
     y = torch.where(mask, led_labels.to(led_logit.dtype), 0.0)  # NaN in unknown labels stays out
     bce = F.binary_cross_entropy_with_logits(
         led_logit, y[:, :, None, None].expand_as(led_logit), reduction="none"
     )
-    p_n = normalize_p(out[P_LOGIT], out[P], p_norm, temperature=temperature)
+    p_n = normalize_p(out[P_LOGIT])
     p_w = smooth_p(p_n, p_blur)  # the cells' weights in the loss
-    if not 0.0 <= heading_mix <= 1.0:
-        raise ValueError(f"heading_mix must be in [0, 1], got {heading_mix}")
     W = led_weights(out[SIN], out[COS], azimuths, clamp)
-    if heading_mix < 1.0:
-        W = heading_mix * W + (1.0 - heading_mix) / n
-    if masked == "impute":
-        known4 = mask[:, :, None, None].to(bce.dtype)
-        count = known4.sum(dim=1)  # (B, 1, 1): known labels per frame
-        mean_known = ((bce * known4).sum(dim=1) / count.clamp_min(1.0)).detach()  # (B, h, w)
-        filled = torch.where(known4.bool(), bce, mean_known[:, None])
-        any_known = mask.any(dim=1, keepdim=True).to(bce.dtype)  # (B, 1)
-        per_led = (filled * p_w[:, None] * W).sum(dim=(2, 3)) * any_known / n  # (B, n)
-    elif masked == "drop":
-        per_led = (bce * p_w[:, None] * W).sum(dim=(2, 3)) * mask / n  # (B, n)
+    known = mask[:, :, None, None].to(bce.dtype)
+    paper = (bce * p_w[:, None] * W * known).sum(dim=(2, 3)).mean(dim=0) / n  # (n,)
+    if led_prior is None:
+        total = paper.sum()
     else:
-        raise ValueError(f"masked must be 'impute' or 'drop', got {masked!r}")
-
-    weight = torch.ones(B).to(led_logit) if sample_weight is None else sample_weight.to(led_logit)
-    weight = weight / weight.sum().clamp_min(1e-12)
-    per_led_mean = (per_led * weight[:, None]).sum(dim=0)  # (n,)
-    total = per_led_mean.sum()
-    if led_aux < 0:
-        raise ValueError(f"led_aux must be >= 0, got {led_aux}")
-    aux = total.new_zeros(())
+        prior = _as_tensor(led_prior, led_logit)
+        if prior.numel() != n:
+            raise ValueError(f"got {prior.numel()} LED priors for {n} LED maps")
+        gain = bce - uninformed_bce(led_logit, prior).detach()
+        total = (gain * p_w[:, None] * W * known).sum(dim=(1, 2, 3)).mean() / n
+    aux = (bce * p_w.detach()[:, None] * known).sum(dim=(1, 2, 3)).mean() / n
     if led_aux > 0:
-        aux_per_led = (bce * p_w.detach()[:, None]).sum(dim=(2, 3)) * mask  # (B, n)
-        aux = (aux_per_led.sum(dim=1) / n * weight).sum()
         total = total + led_aux * aux
-    if led_mil < 0 or not mil_sharpness > 0:
-        raise ValueError(f"need led_mil >= 0 and mil_sharpness > 0, got {led_mil}, {mil_sharpness}")
-    mil = total.new_zeros(())
+    uniform = (bce * known).mean(dim=(2, 3)).sum(dim=1).mean() / n
+    if led_uniform > 0:
+        total = total + led_uniform * uniform
+    mil = contrastive_mil(led_logit, y, mask, pairs, mil_sharpness) if pairs else aux * 0.0
     if led_mil > 0:
-        cells = led_logit.flatten(2)  # (B, n, h*w)
-        # Normalized LSE: between the mean (r -> 0) and the max (r -> inf) of the cell logits.
-        pooled = (
-            torch.logsumexp(mil_sharpness * cells, dim=2) - math.log(cells.shape[2])
-        ) / mil_sharpness
-        mil_bce = F.binary_cross_entropy_with_logits(pooled, y, reduction="none") * mask
-        mil = (mil_bce.sum(dim=1) / n * weight).sum()
         total = total + led_mil * mil
 
     names = list(led_names) if led_names is not None else [str(i) for i in range(n)]
     with torch.no_grad():
         parts: Parts = {
-            "pretext": (total - led_aux * aux - led_mil * mil).detach(),
+            "pretext": paper.sum(),
             "led_aux": aux.detach(),
+            "led_uniform": uniform.detach(),
             "led_mil": mil.detach(),
         }
-        parts.update({f"pretext/{name}": per_led_mean[i].detach() for i, name in enumerate(names)})
+        parts.update({f"pretext/{name}": paper[i] for i, name in enumerate(names)})
         parts["p_n_entropy"] = _entropy(p_n).mean()
         parts["p_n_max"] = p_n.flatten(1).amax(dim=1).mean()
-        known = mask[:, :, None, None].expand_as(bce)
-        parts["led_bce_map"] = bce[known].mean() if known.any() else bce.new_zeros(())
+        cells = mask[:, :, None, None].expand_as(bce)
+        parts["led_bce_map"] = bce[cells].mean() if cells.any() else bce.new_zeros(())
     return total, parts
-
-
-def flip_consistency(
-    out: ModelOutput, mirrored: ModelOutput, p_norm: PNorm = "softmax"
-) -> tuple[Tensor, Parts]:
-    """Disagreement between the maps of images (`out`) and of their mirror images (`mirrored`,
-    the same samples in the same order), mirrored back; a pretext term that needs no pose label.
-
-    Nothing in the pretext loss says *where* on the robot P should peak: any cell whose receptive
-    field sees the LEDs satisfies it, and the runs settle on a cell or two beside the body centre,
-    by the same amount at every distance (docs/results.md). Flip augmentation does not remove that
-    bias: "one cell left of the robot" is as good in a mirrored image as in the original. Asking
-    P_n(x) to equal the mirror of P_n(mirror x) does: a place fixed by the image's left or right
-    cannot satisfy both, a place fixed by the robot's own shape can. Heading mirrors as psi -> -psi,
-    so C(x) should equal the mirrored C and S(x) the negated mirrored S.
-
-    Terms, averaged over the batch: "flip_p", the Jensen-Shannon divergence of the two P_n (in
-    [0, ln 2]); "flip_heading", the squared difference of the heading vectors (C, S) weighted by
-    the mean of the two P_n (in [0, 8]). Total = flip_p + flip_heading / 8: both in [0, ~1].
-    """
-    a = normalize_p(out[P_LOGIT], out[P], p_norm)
-    b = normalize_p(mirrored[P_LOGIT].flip(-1), mirrored[P].flip(-1), p_norm)
-    m = 0.5 * (a + b)
-    tiny = 1e-12
-
-    def kl_to_m(p: Tensor) -> Tensor:
-        return (p * (torch.log(p + tiny) - torch.log(m + tiny))).sum(dim=(1, 2))
-
-    js = 0.5 * (kl_to_m(a) + kl_to_m(b))
-    dc = out[COS] - mirrored[COS].flip(-1)
-    ds = out[SIN] + mirrored[SIN].flip(-1)
-    heading = (m * (dc.square() + ds.square())).sum(dim=(1, 2))
-    total = js.mean() + heading.mean() / 8
-    return total, {"flip_p": js.mean().detach(), "flip_heading": heading.mean().detach()}
 
 
 def position_target(
@@ -287,27 +263,18 @@ def upperbound_loss(
     stride: Stride,
     *,
     disc_diameter_px: float = 20.0,
-    p_norm: PNorm = "softmax",
-    temperature: float = 1.0,
-    heading_weight: HeadingWeight = "detached",
-    heading_factor: float = 1.0,
-    negatives: bool = False,
 ) -> tuple[Tensor, Parts]:
-    """Supervised loss with (u, v, psi) labels: position-map BCE + heading_factor * heading loss.
+    """Supervised loss with (u, v, psi) labels: position-map BCE + heading loss, visible samples.
 
     - Position: BCE (from logits) of the P map against `position_target`, mean over cells, then
-      over visible samples. `negatives=True` also trains frames without a visible robot toward an
-      all-zero map (the reference trains on visible frames; off by default).
+      over visible samples.
     - Heading: squared error between the P_n-weighted vector (sum P_n C, sum P_n S) and
-      (cos psi, sin psi). Chosen over 1 - cos(atan2(...) - psi) because it needs no atan2, whose
-      gradient blows up where the vector is short; for a unit vector it equals 2 (1 - cos(err)),
-      and it also pulls the vector's length to one (confident maps). P_n comes from the prediction
-      (`heading_weight="pred"`, the readout's weighting; the gradient also reaches P; `"detached"`:
-      the same weights, but the heading loss does not move P: with "pred" it pulls P's peak
-      toward the cells where heading reads best, a one-cell bias measured in docs/results.md) or
-      from the normalized target disc (`"target"`, trains the heading maps at the robot only; a visible
-      robot whose disc falls off the output grid then gives a constant loss of 1).
-    - Only visible samples count; with none visible both terms are zeros that keep the graph.
+      (cos psi, sin psi), with P_n detached: the readout's weighting, without letting the heading
+      term drag P's peak to the cells where heading reads best (a cell off the robot at every
+      distance when it could; docs/method.md). Chosen over 1 - cos(atan2(...) - psi) because it
+      needs no atan2, whose gradient blows up where the vector is short; for a unit vector it
+      equals 2 (1 - cos(err)), and it also pulls the vector's length to one.
+    - With no visible sample both terms are zeros that keep the graph.
 
     Parts: "upperbound" (= total), "position", "heading", "n_visible".
     """
@@ -316,42 +283,17 @@ def upperbound_loss(
     visible = visible.to(torch.bool)
     zero = p_logit.sum() * 0.0  # keeps a graph so backward() works on an all-invisible batch
     n_visible = int(visible.sum())
-
-    rows = torch.ones_like(visible) if negatives else visible
-    if rows.any():
-        # Non-visible rows get NaN coordinates -> an all-zero target.
-        nan = torch.full_like(u, float("nan"))
-        target = position_target(
-            torch.where(visible, u, nan)[rows],
-            torch.where(visible, v, nan)[rows],
-            (h, w),
-            stride,
-            disc_diameter_px,
-        )
-        position_loss = F.binary_cross_entropy_with_logits(p_logit[rows], target.to(p_logit))
-    else:
-        position_loss = zero
-
     if n_visible:
-        if heading_weight in ("pred", "detached"):
-            p_n = normalize_p(p_logit[visible], out[P][visible], p_norm, temperature=temperature)
-            if heading_weight == "detached":
-                p_n = p_n.detach()
-        elif heading_weight == "target":
-            disc = position_target(u[visible], v[visible], (h, w), stride, disc_diameter_px)
-            p_n = (disc / disc.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)).to(p_logit)
-        else:
-            raise ValueError(
-                f"heading_weight must be 'pred', 'detached' or 'target', got {heading_weight!r}"
-            )
+        target = position_target(u[visible], v[visible], (h, w), stride, disc_diameter_px)
+        position_loss = F.binary_cross_entropy_with_logits(p_logit[visible], target.to(p_logit))
+        p_n = normalize_p(p_logit[visible]).detach()
         c = (p_n * out[COS][visible]).sum(dim=(1, 2))
         s = (p_n * out[SIN][visible]).sum(dim=(1, 2))
         psi_v = psi[visible].to(p_logit)
         heading_loss = ((c - torch.cos(psi_v)).square() + (s - torch.sin(psi_v)).square()).mean()
     else:
-        heading_loss = zero
-
-    total = position_loss + heading_factor * heading_loss
+        position_loss = heading_loss = zero
+    total = position_loss + heading_loss
     parts: Parts = {
         "upperbound": total.detach(),
         "position": position_loss.detach(),
@@ -359,3 +301,14 @@ def upperbound_loss(
         "n_visible": torch.tensor(float(n_visible)),
     }
     return total, parts
+
+
+__all__ = [
+    "contrastive_mil",
+    "led_weights",
+    "position_target",
+    "pretext_loss",
+    "smooth_p",
+    "uninformed_bce",
+    "upperbound_loss",
+]

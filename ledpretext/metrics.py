@@ -3,6 +3,8 @@
 `summarize` reads the per-sample table of `evaluate.per_sample_table` (one row per frame):
 - `visible` (bool): the target robot is visible; only these rows are scored.
 - `E_uv` [px] and `E_psi` [deg]: per-frame errors (`position_error`, `heading_error`).
+- `presence` (optional): the "peer in view" score; `presence_auc` is its ROC AUC against
+  `visible` over all rows.
 - for each LED <x>: `led_<x>_prob` (predicted on-probability), `led_<x>_true` (0/1 label), and
   optionally `led_<x>_known` (bool: the label exists) and `facing_<x>` (bool: the LED faces the
   camera, `geometry.leds_facing_camera`); a missing optional column counts as all True.
@@ -22,6 +24,7 @@ from ledpretext.geometry import angle_difference
 COL_VISIBLE: Final = "visible"
 COL_E_UV: Final = "E_uv"
 COL_E_PSI: Final = "E_psi"
+COL_PRESENCE: Final = "presence"
 
 
 def led_column(name: str, what: str) -> str:
@@ -138,4 +141,8 @@ def summarize(
         if probs
         else float("nan")
     )
+    # Presence against motion-capture visibility, over every frame (in view or not).
+    if COL_PRESENCE in per_sample:
+        score = per_sample[COL_PRESENCE].to_numpy(np.float64)
+        out["presence_auc"] = led_auc(score, _bool_column(per_sample, COL_VISIBLE))
     return out

@@ -221,20 +221,10 @@ CPU_160X90_LAYERS: Final[tuple[LayerSpec, ...]] = (
 CPU_320X180_LAYERS: Final[tuple[LayerSpec, ...]] = (
     Conv(12), Conv(24), POOL, Conv(32), POOL, Conv(32), POOL, Conv(64, 3, 2), Conv(64, 3, 2),
 )  # fmt: skip
-# 192x108 in, stride 4 (48x27 maps), field 52 px: cpu_128x72's channels with the two last layers
-# dilated, so the field keeps its ratio to the width while a map cell shrinks from 20 to 13 px
-# (at 640): the resolution probe of docs/results.md. About 2.3x cpu_128x72's compute.
-CPU_192X108_LAYERS: Final[tuple[LayerSpec, ...]] = (
-    Conv(8), Conv(16), POOL, Conv(24), POOL, Conv(32), Conv(48, 3, 2), Conv(48, 3, 2),
-)  # fmt: skip
 # 128x72 in, stride 4 (32x18 maps), field 36 px: slim channels so one CPU core trains an epoch of
 # 10k frames in about two minutes (the 160x90 model above takes about five times as long).
 CPU_128X72_LAYERS: Final[tuple[LayerSpec, ...]] = (
     Conv(8), Conv(16), POOL, Conv(24), POOL, Conv(32), Conv(48), Conv(48),
-)  # fmt: skip
-# cpu_128x72 with the last three layers 1 high: the same 36 px field across, 12 px up and down.
-CPU_128X72_FLAT_LAYERS: Final[tuple[LayerSpec, ...]] = (
-    Conv(8), Conv(16), POOL, Conv(24), POOL, Conv(48, (1, 3)), Conv(64, (1, 3)), Conv(64, (1, 3)),
 )  # fmt: skip
 
 
@@ -246,22 +236,8 @@ def build_cpu_160x90(n_leds: int, **kw) -> LedFCN:
     return LedFCN(CPU_160X90_LAYERS, n_leds, input_size=(160, 90), **kw)
 
 
-def build_cpu_160x90_wide(n_leds: int, **kw) -> LedFCN:
-    """cpu_160x90 with twice the channels (same field), for capacity checks on CPU."""
-    kw.setdefault("width", 2.0)
-    return LedFCN(CPU_160X90_LAYERS, n_leds, input_size=(160, 90), **kw)
-
-
 def build_cpu_128x72(n_leds: int, **kw) -> LedFCN:
     return LedFCN(CPU_128X72_LAYERS, n_leds, input_size=(128, 72), **kw)
-
-
-def build_cpu_128x72_flat(n_leds: int, **kw) -> LedFCN:
-    return LedFCN(CPU_128X72_FLAT_LAYERS, n_leds, input_size=(128, 72), **kw)
-
-
-def build_cpu_192x108(n_leds: int, **kw) -> LedFCN:
-    return LedFCN(CPU_192X108_LAYERS, n_leds, input_size=(192, 108), **kw)
 
 
 def build_cpu_320x180(n_leds: int, **kw) -> LedFCN:
@@ -271,23 +247,24 @@ def build_cpu_320x180(n_leds: int, **kw) -> LedFCN:
 MODELS: dict[str, Callable[..., LedFCN]] = {
     "paper": build_paper,
     "cpu_128x72": build_cpu_128x72,
-    "cpu_128x72_flat": build_cpu_128x72_flat,
     "cpu_160x90": build_cpu_160x90,
-    "cpu_192x108": build_cpu_192x108,
-    "cpu_160x90_wide": build_cpu_160x90_wide,
     "cpu_320x180": build_cpu_320x180,
 }
 
 
 @dataclass
 class ModelConfig:
-    """Which network to build; recorded in checkpoints."""
+    """Which network to build; recorded in checkpoints. The defaults are the `cpu` recipe's."""
 
-    builder: str = "paper"  # key of MODELS
+    builder: str = "cpu_128x72"  # key of MODELS
     n_leds: int = 4  # LED maps to predict; build_model(n_leds=...) from the data overrides it
-    head_norm: bool = True  # BatchNorm on the head's output maps, as the reference model
+    # BatchNorm on the head's output maps, as the reference model has: off, since it pins the mean
+    # and spread of P's logits over the batch and the Upperbound's P then learned far slower.
+    head_norm: bool = False
     width: float | None = None  # channel multiplier for the body; None = the builder's default
-    p_gain: float = 1.0  # gain on the position logit = 1 / softmax temperature of P_n
+    # Gain on the position logit = 1 / softmax temperature of P_n: at 4 the belief concentrates
+    # four times faster per step, at 1 (the paper) it did not leave chance within the CPU budget.
+    p_gain: float = 4.0
     # Input width [px] the frames are resized to; the height keeps the builder's aspect. None =
     # the builder's own size. The network is fully convolutional, so the same weights run at any
     # size and a checkpoint can be fine-tuned at another (`init_from`): the receptive field stays

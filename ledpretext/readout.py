@@ -3,14 +3,12 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
 
 import torch
 from torch import Tensor
 
-from ledpretext.model import COS, LED, P_LOGIT, SIN, ModelOutput, P
+from ledpretext.model import COS, LED, P_LOGIT, SIN, ModelOutput
 
-PNorm = Literal["softmax", "sum"]
 Stride = int | tuple[int, int]  # int, or (sy, sx) [input px per output cell]
 
 
@@ -34,23 +32,12 @@ def cell_centres(
     return u, v
 
 
-def normalize_p(
-    p_logit: Tensor, p: Tensor, mode: PNorm = "softmax", *, temperature: float = 1.0
-) -> Tensor:
-    """P_n (B, h, w): the position belief normalized to sum to one per sample.
-
-    - "softmax": spatial softmax of p_logit / temperature. Peaks can grow without bound, and the
-      gradient does not vanish where sigmoid(p) saturates.
-    - "sum": p / sum(p), the paper's normalized map. Since p is a sigmoid, its mass can never fully
-      leave the background: h*w cells at p ~ 1e-3 still hold noticeable mass next to one peak.
-    """
-    if mode == "softmax":
-        flat = (p_logit / temperature).flatten(1)
-        return torch.softmax(flat, dim=1).view_as(p_logit)
-    if mode == "sum":
-        # sigmoid > 0, the clamp only guards against underflow to exactly zero everywhere.
-        return p / p.sum(dim=(1, 2), keepdim=True).clamp_min(1e-12)
-    raise ValueError(f"p_norm must be 'softmax' or 'sum', got {mode!r}")
+def normalize_p(p_logit: Tensor) -> Tensor:
+    """P_n (B, h, w): the position belief normalized to sum to one per sample, as the spatial
+    softmax of P's logits. The paper writes P / sum(P); a sigmoid never reaches 0, so that map
+    keeps mass on the background, while the softmax's peaks can grow without bound and its
+    gradient does not vanish where sigmoid(P) saturates."""
+    return torch.softmax(p_logit.flatten(1), dim=1).view_as(p_logit)
 
 
 def position(p_logit: Tensor, stride: Stride, refine: bool = False) -> Tensor:
@@ -104,6 +91,18 @@ def led_probabilities(p_n: Tensor, led: Tensor) -> Tensor:
     return torch.einsum("bhw,bnhw->bn", p_n, led)
 
 
+# A frame shows the peer when its presence reaches this: some LED read with 3:1 confidence.
+PRESENCE_THRESHOLD = 0.5
+
+
+def presence(led_prob: Tensor) -> Tensor:
+    """(B,) "peer in view" score in [0, 1] from the LED probabilities (B, n) read where P points:
+    how sure the model is of its surest LED, |2 p - 1|. A Pretext model is trained on every frame,
+    and in a frame without the peer no LED can be read, so its LED maps learn to answer 1/2
+    there; where the peer is in view the LEDs facing the camera are read with confidence."""
+    return (2.0 * led_prob - 1.0).abs().amax(dim=1)
+
+
 @dataclass(frozen=True)
 class ReadoutResult:
     """Per-sample predictions of one batch."""
@@ -112,6 +111,7 @@ class ReadoutResult:
     psi: Tensor  # (B,) viewing heading [rad], in [-pi, pi)
     led_prob: Tensor  # (B, n) LED-on probabilities
     p_n: Tensor  # (B, h, w) normalized position belief used for psi and led_prob
+    presence: Tensor  # (B,) "peer in view" score in [0, 1] (`presence`)
 
 
 def flip_average(
@@ -133,11 +133,13 @@ def flip_average(
     s = torch.sin(result.psi) - torch.sin(mirrored.psi)
     c = torch.cos(result.psi) + torch.cos(mirrored.psi)
     perm = mirror_perm.to(device=result.led_prob.device, dtype=torch.long)
+    led_prob = 0.5 * (result.led_prob + mirrored.led_prob[:, perm])
     return ReadoutResult(
         uv=torch.stack([u, v], dim=1),
         psi=wrap_angle(torch.atan2(s, c)),
-        led_prob=0.5 * (result.led_prob + mirrored.led_prob[:, perm]),
+        led_prob=led_prob,
         p_n=0.5 * (result.p_n + mirrored.p_n.flip(-1)),
+        presence=presence(led_prob),
     )
 
 
@@ -146,15 +148,15 @@ class Readout:
     """All readouts of a model output with one set of options."""
 
     stride: Stride  # output stride of the model [input px per cell], int or (sy, sx)
-    p_norm: PNorm = "softmax"  # how P_n is formed; use the one the model was trained with
-    temperature: float = 1.0  # softmax temperature (p_norm="softmax" only)
     refine: bool = False  # sub-cell position refinement around the argmax
 
     def __call__(self, out: ModelOutput) -> ReadoutResult:
-        p_n = normalize_p(out[P_LOGIT], out[P], self.p_norm, temperature=self.temperature)
+        p_n = normalize_p(out[P_LOGIT])
+        led_prob = led_probabilities(p_n, out[LED])
         return ReadoutResult(
             uv=position(out[P_LOGIT], self.stride, refine=self.refine),
             psi=heading(p_n, out[SIN], out[COS]),
-            led_prob=led_probabilities(p_n, out[LED]),
+            led_prob=led_prob,
             p_n=p_n,
+            presence=presence(led_prob),
         )

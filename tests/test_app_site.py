@@ -45,11 +45,12 @@ _site_lock = threading.Lock()
 def build_site(root: Path) -> Site:
     """Write the site below `root` (about 20 s on 2 cores)."""
     from ledpretext.checkpoint import load_checkpoint, save_checkpoint
+    from ledpretext.config import OptimConfig, TrainConfig
     from ledpretext.data import DataConfig, SplitConfig
     from ledpretext.evaluate import EvalConfig, evaluate
     from ledpretext.model import ModelConfig, build_model
     from ledpretext.synth import SynthConfig, generate
-    from ledpretext.train import OptimConfig, TrainConfig, train
+    from ledpretext.train import train
 
     data, runs = root / "data", root / "runs"
     data.mkdir(parents=True)
@@ -62,6 +63,7 @@ def build_site(root: Path) -> Site:
     run = runs / "tiny"
     train(
         TrainConfig(
+            recipe="none",
             data=DataConfig(
                 recordings=(recording,),
                 split=SplitConfig(block_s=10, val_share=0.2, test_share=0.2, guard_s=1),
@@ -70,7 +72,8 @@ def build_site(root: Path) -> Site:
             optim=OptimConfig(epochs=1, batch_size=16, lr=3e-3, warmup_epochs=0.2),
             run_dir=run,
             progress=False,
-        )
+        ),
+        stop_after=None,
     )
     evaluate(
         EvalConfig(

@@ -121,7 +121,7 @@ def copy_run(ws: Workspace, name: str, change: dict[str, Any], worse_rows: int =
         for part in parents:
             node = node[part]
         node[last] = value
-    model, _ = load_model(site_ckpt)
+    model = load_model(site_ckpt)
     target = ws.runs / name / "best.safetensors"
     save_checkpoint(target, model, config, site_ckpt.robot, site_ckpt.epoch)
     return copy_eval(ws, "tiny/eval/all", target, f"{name}/eval/all", worse_rows)

@@ -8,9 +8,9 @@ from pathlib import Path
 import pytest
 
 from ledpretext.augment import AugmentConfig
+from ledpretext.config import TrainConfig
 from ledpretext.configio import field_docs, from_dict, to_dict
 from ledpretext.errors import ConfigError
-from ledpretext.train import TrainConfig
 
 
 def test_train_config_round_trips_through_a_dict() -> None:

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from ledpretext.configio import from_dict, to_dict
 from ledpretext.data import DataConfig, SplitConfig, assign_blocks, read_exclusions
@@ -156,3 +157,63 @@ def test_an_exclusion_list_leaves_rows_out_of_train_and_val_only(recording_facto
     with pytest.raises(ConfigError, match="which has rows 0-"):
         load_frames([rec], config, "train", (32, 18), progress=False)
     rec.close()
+
+
+def test_contrast_partners_pick_the_most_different_labels_nearby() -> None:
+    import pandas as pd
+
+    from ledpretext.data import contrast_partners
+
+    t = np.array([0.0, 0.3, 0.6, 1.0, 5.0, 0.0, 0.3]) * 1e9
+    table = pd.DataFrame(
+        {
+            "recording": ["a"] * 5 + ["b"] * 2,
+            "camera": ["RM1"] * 7,
+            "peer": ["RM2"] * 7,
+            "t_ns": t.astype(np.int64),
+            "led_x": [0, 0, 1, 1, 1, 0, 0],
+            "led_y": [0, 1, 1, 1, 1, 0, 0],
+        }
+    )
+    partners = contrast_partners(table, ["x", "y"], window_s=1.5)
+    # Row 0 (0, 0): rows 2 and 3 differ in both LEDs; row 2 is nearer.
+    assert partners[0] == 2
+    # Row 4 is 4 s from any other: nothing in its window. Recording b's labels never change.
+    assert partners[4] == -1 and partners[5] == partners[6] == -1
+    # Pairs stay within one stream: nothing of recording a is paired with b.
+    assert set(partners[:4]) <= {0, 1, 2, 3}
+    assert (contrast_partners(table, ["x", "y"], 0.0) == -1).all()
+    # An unknown label (-1) is not counted as differing.
+    table.loc[2, "led_y"] = -1
+    assert contrast_partners(table, ["x", "y"], window_s=1.5)[0] == 3
+
+
+def test_led_period_is_read_from_the_label_changes() -> None:
+    import pandas as pd
+
+    from ledpretext.data import led_period_s
+
+    t = np.arange(30) / 3.0  # 3 fps for 10 s
+    states = (np.floor(t / 2.0) % 2).astype(int)  # changes every 2 s
+    table = pd.DataFrame({"t_ns": (t * 1e9).astype(np.int64), "led_x": states})
+    assert led_period_s(table, ["x"]) == pytest.approx(2.0, abs=0.34)
+    assert led_period_s(table.assign(led_x=1), ["x"]) is None
+
+
+def test_frames_without_pose_carry_no_motion_capture_column(written_recording) -> None:
+    from ledpretext.data import LED_ONLY_COLUMNS, DataConfig, load_frames
+    from ledpretext.errors import ConfigError
+    from ledpretext.recording import Recording
+
+    config = DataConfig(test_recordings=(written_recording.path,))
+    with Recording.open(written_recording.path) as rec:
+        frames = load_frames([rec], config, "test", (32, 18), pose=False, progress=False)
+        with_pose = load_frames([rec], config, "test", (32, 18), progress=False)
+        with pytest.raises(ConfigError, match="visibility"):
+            load_frames([rec], config, "test", (32, 18), pose=False, only_visible=True,
+                        progress=False)  # fmt: skip
+    assert not frames.has_pose and with_pose.has_pose
+    assert torch.equal(frames.images, with_pose.images) and torch.equal(frames.leds, with_pose.leds)
+    leds = {c for c in frames.table.columns if c.startswith("led_")}
+    assert set(frames.table.columns) <= set(LED_ONLY_COLUMNS) | leds
+    assert "u" in with_pose.table.columns and "visible" in with_pose.table.columns

@@ -55,7 +55,7 @@ def exported(tmp_path_factory: pytest.TempPathFactory):
     written = write_test_recording(folder / "rec.mcap", duration_s=2.0)
     model_config = ModelConfig(builder="cpu_160x90")
     model = build_model(model_config, n_leds=4)
-    config = {"model": to_dict(model_config), "loss": {"p_norm": "softmax"}, "data": {}}
+    config = {"model": to_dict(model_config), "loss": {}, "data": {}}
     ckpt = save_checkpoint(folder / "m.safetensors", model, config, written.robots[0], epoch=1)
     out = folder / "rec.rrd"
     summary = export_rerun(

@@ -11,11 +11,12 @@ import torch.nn.functional as F
 
 from ledpretext.losses import (
     Clamp,
-    flip_consistency,
+    contrastive_mil,
     led_weights,
     position_target,
     pretext_loss,
     smooth_p,
+    uninformed_bce,
     upperbound_loss,
 )
 from ledpretext.model import MODELS, ModelOutput
@@ -179,28 +180,34 @@ def test_smooth_p_keeps_mass_at_the_border_and_refuses_even_sizes() -> None:
             smooth_p(p, bad)
 
 
-def test_pretext_loss_sum_normalization_and_names() -> None:
+def test_pretext_loss_names_its_parts() -> None:
     out, _ = maps(B=2)
     labels = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
     mask = torch.ones(2, 4, dtype=torch.bool)
     total, parts = pretext_loss(
-        out, labels, mask, AZ, p_norm="sum", clamp="shifted", led_names=["bf", "bb", "tl", "tr"]
+        out, labels, mask, AZ, clamp="shifted", led_names=["bf", "bb", "tl", "tr"]
     )
     assert set(parts) >= {"pretext", "pretext/bf", "pretext/tr", "p_n_entropy", "led_bce_map"}
-    assert total.item() > 0
+    per_led = sum(parts[f"pretext/{k}"] for k in ("bf", "bb", "tl", "tr"))
+    assert per_led.item() == pytest.approx(parts["pretext"].item(), rel=1e-6)
+    assert total.item() == pytest.approx(parts["pretext"].item(), rel=1e-6)
 
 
-def test_pretext_loss_mask_and_sample_weight() -> None:
+def test_pretext_loss_masks_unknown_labels_and_averages_the_batch() -> None:
     out, _ = maps(B=2)
     labels = torch.tensor([[1.0, float("nan"), 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
     mask = torch.tensor([[True, False, True, True], [True, True, True, True]])
     total, parts = pretext_loss(out, labels, mask, AZ)
-    assert torch.isfinite(total)
-    # Weight only sample 1 -> the loss of sample 1 alone.
-    only_second, _ = pretext_loss(out, labels, mask, AZ, sample_weight=torch.tensor([0.0, 1.0]))
-    out1 = out.select(slice(1, None))
-    second, _ = pretext_loss(out1, labels[1:], mask[1:], AZ)
-    assert only_second.item() == pytest.approx(second.item(), rel=1e-5)
+    assert torch.isfinite(total) and parts["pretext/1"].isfinite()
+    single = [
+        pretext_loss(out.select(slice(i, i + 1)), labels[i : i + 1], mask[i : i + 1], AZ)[0]
+        for i in range(2)
+    ]
+    assert total.item() == pytest.approx(float(sum(single)) / 2, rel=1e-5)
+    # The unknown label's map gets no gradient from the frame.
+    leaf = out.led_logit.detach().clone().requires_grad_()
+    pretext_loss(dataclasses.replace(out, led_logit=leaf), labels, mask, AZ)[0].backward()
+    assert leaf.grad[0, 1].abs().max() == 0 and leaf.grad[0, 0].abs().max() > 0
 
 
 def test_pretext_loss_gradient_reaches_every_map() -> None:
@@ -246,8 +253,7 @@ def _hand_out(p_logit: torch.Tensor, psi_map: float, n: int = 4) -> ModelOutput:
     )
 
 
-@pytest.mark.parametrize("heading_weight", ["pred", "detached", "target"])
-def test_upperbound_heading_term(heading_weight: str) -> None:
+def test_upperbound_heading_term() -> None:
     p_logit = torch.zeros(1, 6, 8)
     u, v, vis = torch.tensor([20.0]), torch.tensor([20.0]), torch.tensor([True])
     for err, expected in ((0.0, 0.0), (math.pi / 2, 2.0), (math.pi, 4.0)):
@@ -259,7 +265,6 @@ def test_upperbound_heading_term(heading_weight: str) -> None:
             torch.tensor([0.3]),
             vis,
             8,
-            heading_weight=heading_weight,  # type: ignore[arg-type]
         )
         assert parts["heading"].item() == pytest.approx(expected, abs=1e-5)
 
@@ -275,26 +280,16 @@ def test_a_detached_heading_weight_leaves_p_to_the_position_term() -> None:
         torch.rand(1, 6, 8, generator=torch.Generator().manual_seed(0)) * 6.0
     )  # varies per cell
 
-    def p_gradient(weight: str, heading_factor: float) -> torch.Tensor:
+    def p_gradient(heading: torch.Tensor) -> torch.Tensor:
         p_logit = torch.randn(1, 6, 8, generator=torch.Generator().manual_seed(1)).requires_grad_()
         out = _hand_out(p_logit, 0.0)
-        out.sin, out.cos = torch.sin(angles), torch.cos(angles)
-        total, _ = upperbound_loss(
-            out,
-            u,
-            v,
-            psi,
-            vis,
-            8,
-            heading_weight=weight,
-            heading_factor=heading_factor,  # type: ignore[arg-type]
-        )
+        out.sin, out.cos = torch.sin(heading), torch.cos(heading)
+        total, _ = upperbound_loss(out, u, v, psi, vis, 8)
         (grad,) = torch.autograd.grad(total, p_logit)
         return grad
 
-    # "pred": the heading term moves P too; "detached": P's gradient is the position term's alone.
-    assert not torch.allclose(p_gradient("pred", 1.0), p_gradient("pred", 0.0))
-    assert torch.allclose(p_gradient("detached", 1.0), p_gradient("detached", 0.0))
+    # P's gradient is the position term's alone, whatever the heading maps read.
+    assert torch.allclose(p_gradient(angles), p_gradient(angles * 0 + 0.3))
 
 
 def test_upperbound_position_term_is_bce_against_target_on_visible_only() -> None:
@@ -308,8 +303,6 @@ def test_upperbound_position_term_is_bce_against_target_on_visible_only() -> Non
     expected = F.binary_cross_entropy_with_logits(p_logit[vis], target)
     assert parts["position"].item() == pytest.approx(expected.item(), rel=1e-6)
     assert parts["n_visible"].item() == 2
-    total_neg, parts_neg = upperbound_loss(out, u, v, torch.zeros(3), vis, 8, negatives=True)
-    assert torch.isfinite(total_neg) and parts_neg["position"] != parts["position"]
 
 
 def test_upperbound_without_visible_samples_is_zero_with_graph() -> None:
@@ -346,25 +339,6 @@ def _grads(**kw) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     return total, {k: v.grad.clone() for k, v in leaves.items()} | {"parts": parts}  # type: ignore[dict-item]
 
 
-def test_heading_mix_zero_weighs_leds_uniformly_and_leaves_psi_alone() -> None:
-    out, _ = maps(seed=3)
-    labels = torch.tensor([[1.0, 0.0, 1.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
-    mask = torch.ones(2, 4, dtype=torch.bool)
-    total, _ = pretext_loss(out, labels, mask, AZ, heading_mix=0.0)
-    bce = F.binary_cross_entropy_with_logits(
-        out.led_logit, labels[:, :, None, None].expand_as(out.led_logit), reduction="none"
-    )
-    p_n = torch.softmax(out.p_logit.flatten(1), 1).view_as(out.p_logit)
-    expected = ((bce * p_n[:, None]).sum(dim=(2, 3)) / 4 / 4).sum(1).mean()
-    assert total.item() == pytest.approx(expected.item(), rel=1e-5)
-    _, grads = _grads(heading_mix=0.0)
-    assert grads["sin_raw"].abs().max() == 0 and grads["cos_raw"].abs().max() == 0
-    _, half = _grads(heading_mix=0.5)
-    assert half["sin_raw"].abs().max() > 0
-    with pytest.raises(ValueError, match="heading_mix"):
-        pretext_loss(out, labels, mask, AZ, heading_mix=1.5)
-
-
 def test_led_aux_trains_led_maps_only() -> None:
     """The auxiliary LED term changes the LED gradient, not that of P or Psi."""
     base_total, base = _grads()
@@ -378,119 +352,84 @@ def test_led_aux_trains_led_maps_only() -> None:
     assert aux_total.item() == pytest.approx(expected, rel=1e-6)
 
 
-def test_led_mil_pools_led_maps_softly_and_leaves_p_and_psi_alone() -> None:
-    base_total, base = _grads()
-    mil_total, mil = _grads(led_mil=1.0, mil_sharpness=4.0)
-    for name in ("p_logit", "sin_raw", "cos_raw"):
-        torch.testing.assert_close(mil[name], base[name])
-    assert (mil["led_logit"] - base["led_logit"]).abs().max() > 1e-4
-    parts = mil["parts"]
-    assert mil_total.item() == pytest.approx(base_total.item() + parts["led_mil"].item(), rel=1e-6)
-    # The pooled logit of a map with one strong cell sits near that cell (soft max), so a lit LED
-    # anywhere in the image explains an "on" label.
-    out, _ = maps(B=1, n=1, h=4, w=4)
-    out.led_logit = torch.full((1, 1, 4, 4), -6.0)
-    out.led_logit[0, 0, 2, 1] = 6.0
-    on, off = torch.ones(1, 1), torch.zeros(1, 1)
-    mask = torch.ones(1, 1, dtype=torch.bool)
-    az = torch.zeros(1)
-    _, p_on = pretext_loss(out, on, mask, az, led_mil=1.0, mil_sharpness=8.0)
-    _, p_off = pretext_loss(out, off, mask, az, led_mil=1.0, mil_sharpness=8.0)
-    assert p_on["led_mil"] < 0.05 < 3.0 < p_off["led_mil"]
+def _pair_out(a: torch.Tensor, b: torch.Tensor) -> ModelOutput:
+    """Two frames (one LED) whose LED maps are `a` and `b` (h, w); the other maps flat."""
+    led = torch.stack([a, b])[:, None]
+    zeros = torch.zeros(2, *a.shape)
+    return ModelOutput(zeros, zeros + 0.5, zeros, zeros + 1, led, torch.sigmoid(led))
 
 
-def _random_out(B: int = 2, h: int = 6, w: int = 8, n: int = 4, seed: int = 0) -> ModelOutput:
-    g = torch.Generator().manual_seed(seed)
-    p_logit = torch.randn(B, h, w, generator=g) * 3
-    angle = torch.rand(B, h, w, generator=g) * 6.0
-    led_logit = torch.randn(B, n, h, w, generator=g)
-    return ModelOutput(
-        p_logit=p_logit,
-        p=torch.sigmoid(p_logit),
-        sin=torch.sin(angle),
-        cos=torch.cos(angle),
-        led_logit=led_logit,
-        led=torch.sigmoid(led_logit),
+def test_contrastive_mil_asks_the_on_frame_to_pool_higher() -> None:
+    background = torch.randn(4, 5, generator=torch.Generator().manual_seed(0))
+    lit = background.clone()
+    lit[2, 3] += 8.0  # the lit LED in the first frame only
+    out = _pair_out(lit, background)
+    mask = torch.ones(2, 1, dtype=torch.bool)
+    on_off = contrastive_mil(out.led_logit, torch.tensor([[1.0], [0.0]]), mask, 1, 4.0)
+    off_on = contrastive_mil(out.led_logit, torch.tensor([[0.0], [1.0]]), mask, 1, 4.0)
+    assert on_off.item() < 0.1 < 2.0 < off_on.item()
+    # The same background in both frames cancels: a constant added to both changes nothing, and a
+    # pair of two empty frames has the chance value whatever the background.
+    shifted = contrastive_mil(out.led_logit + 3.0, torch.tensor([[1.0], [0.0]]), mask, 1, 4.0)
+    assert shifted.item() == pytest.approx(on_off.item(), rel=1e-5)
+    empty = _pair_out(background, background)
+    chance = contrastive_mil(empty.led_logit, torch.tensor([[1.0], [0.0]]), mask, 1, 4.0)
+    assert chance.item() == pytest.approx(math.log(2), rel=1e-6)
+    # Pairs whose labels agree add nothing.
+    same = contrastive_mil(out.led_logit, torch.tensor([[1.0], [1.0]]), mask, 1, 4.0)
+    assert same.item() == 0.0
+
+
+def test_led_mil_trains_led_maps_only() -> None:
+    out, leaves = maps(B=4, requires_grad=True, seed=3)
+    labels = torch.tensor([[1.0, 0, 1, 0], [0.0, 0, 1, 1], [0.0, 1, 1, 0], [1.0, 1, 0, 1]])
+    mask = torch.ones(4, 4, dtype=torch.bool)
+    base, _ = pretext_loss(out, labels, mask, AZ, pairs=2)
+    grads = torch.autograd.grad(base, list(leaves.values()), retain_graph=True)
+    with_mil, parts = pretext_loss(out, labels, mask, AZ, pairs=2, led_mil=1.0)
+    mil_grads = torch.autograd.grad(with_mil, list(leaves.values()))
+    for name, g, h in zip(leaves, grads, mil_grads, strict=True):
+        if name == "led_logit":
+            assert (g - h).abs().max() > 1e-4
+        else:
+            torch.testing.assert_close(g, h)
+    assert with_mil.item() == pytest.approx(base.item() + parts["led_mil"].item(), rel=1e-6)
+
+
+def test_the_baseline_stops_confident_ignorance_from_pushing_p_away() -> None:
+    """Two cells; the LED maps know nothing at either, but are confident at cell 0 (the salient
+    robot) and say 1/2 at cell 1. Over both labels, the paper's loss pushes P off cell 0; with the
+    uninformed baseline P's gradient averages to zero, and a cell that reads the LED attracts P."""
+    z = torch.tensor([3.0, 0.0])
+
+    def p_grad(led_logit: torch.Tensor, label: float, prior: torch.Tensor | None) -> torch.Tensor:
+        p_logit = torch.zeros(1, 1, 2, requires_grad=True)
+        out = ModelOutput(
+            p_logit, torch.sigmoid(p_logit), torch.zeros(1, 1, 2), torch.ones(1, 1, 2),
+            led_logit.reshape(1, 1, 1, 2), torch.sigmoid(led_logit).reshape(1, 1, 1, 2),
+        )  # fmt: skip
+        y, m = torch.tensor([[label]]), torch.ones(1, 1, dtype=torch.bool)
+        total, _ = pretext_loss(out, y, m, torch.zeros(1), led_prior=prior)
+        (grad,) = torch.autograd.grad(total, p_logit)
+        return grad.flatten()
+
+    prior = torch.tensor([0.5])
+    paper = p_grad(z, 1.0, None) + p_grad(z, 0.0, None)
+    assert paper[0] > 0  # descent lowers P's logit at the confident cell
+    baseline = p_grad(z, 1.0, prior) + p_grad(z, 0.0, prior)
+    torch.testing.assert_close(baseline, torch.zeros(2))
+    # A cell that reads the LED (logit follows the label) draws P to it.
+    read = p_grad(torch.tensor([3.0, 0.0]), 1.0, prior) + p_grad(
+        torch.tensor([-3.0, 0.0]), 0.0, prior
     )
-
-
-def test_flip_consistency_is_zero_for_mirror_equivariant_maps() -> None:
-    out = _random_out()
-    # What an equivariant network gives for the mirror image: every map mirrored, sin negated.
-    mirrored = ModelOutput(
-        p_logit=out.p_logit.flip(-1),
-        p=out.p.flip(-1),
-        sin=-out.sin.flip(-1),
-        cos=out.cos.flip(-1),
-        led_logit=out.led_logit.flip(-1),
-        led=out.led.flip(-1),
-    )
-    total, parts = flip_consistency(out, mirrored)
-    assert total.item() == pytest.approx(0.0, abs=1e-6)
-    assert parts["flip_p"].item() == pytest.approx(0.0, abs=1e-6)
-
-
-def test_flip_consistency_penalizes_a_peak_beside_the_robot_in_image_space() -> None:
-    # A robot at column 4 of 8 (mirror: column 3); P peaks one cell left of it in both images.
-    p_logit = torch.full((1, 1, 8), -20.0)
-    left = p_logit.clone()
-    left[0, 0, 3] = 20.0  # image: one left of 4
-    left_in_mirror = p_logit.clone()
-    left_in_mirror[0, 0, 2] = 20.0  # mirror image: one left of 3
-    zeros = torch.zeros(1, 1, 8)
-    leds = torch.zeros(1, 4, 1, 8)
-
-    def out_for(logit: torch.Tensor) -> ModelOutput:
-        return ModelOutput(logit, torch.sigmoid(logit), zeros, zeros + 1, leds, leds + 0.5)
-
-    _, parts = flip_consistency(out_for(left), out_for(left_in_mirror))
-    assert parts["flip_p"].item() == pytest.approx(math.log(2), rel=1e-4)  # disjoint: the maximum
-    # Peaks at the mirror-consistent place (column 4 in the image, 3 in the mirror): none.
-    at = p_logit.clone()
-    at[0, 0, 4] = 20.0
-    at_in_mirror = p_logit.clone()
-    at_in_mirror[0, 0, 3] = 20.0
-    _, parts = flip_consistency(out_for(at), out_for(at_in_mirror))
-    assert parts["flip_p"].item() == pytest.approx(0.0, abs=1e-6)
-
-
-def test_an_unknown_label_does_not_pull_the_heading_toward_its_led() -> None:
-    # Every LED read equally well; LED 1's label unknown. Dropping its term leaves a zero-loss
-    # direction: the heading that minimizes the loss is that LED's azimuth. Imputing the frame's
-    # mean known BCE there leaves no direction better than another.
-    psis = torch.deg2rad(torch.arange(-180.0, 180.0, 1.0))
-    k = psis.numel()
-    out = ModelOutput(
-        p_logit=torch.zeros(k, 1, 1),
-        p=torch.full((k, 1, 1), 0.5),
-        sin=torch.sin(psis)[:, None, None] * 0.8,
-        cos=torch.cos(psis)[:, None, None] * 0.8,
-        led_logit=torch.full((k, 4, 1, 1), 3.0),
-        led=torch.sigmoid(torch.full((k, 4, 1, 1), 3.0)),
-    )
-    labels = torch.ones(1, 4)
-    mask = torch.tensor([[True, False, True, True]])
-
-    def losses(masked: str) -> torch.Tensor:
-        return torch.stack([
-            pretext_loss(out.select(slice(i, i + 1)), labels, mask, AZ, masked=masked)[0]
-            for i in range(k)
-        ])  # fmt: skip
-
-    dropped, imputed = losses("drop"), losses("impute")
-    best = math.degrees(psis[int(dropped.argmin())].item())
-    assert abs(math.remainder(best - math.degrees(AZ[1]), 360.0)) < 1.0
-    assert dropped.max() - dropped.min() > 0.01
-    assert (imputed.max() - imputed.min()).item() < 1e-6
-    # With every label known the two agree; an unknown label's map gets no gradient.
-    everything = torch.ones(1, 4, dtype=torch.bool)
-    one = out.select(slice(0, 1))
-    assert pretext_loss(one, labels, everything, AZ)[0].item() == pytest.approx(
-        pretext_loss(one, labels, everything, AZ, masked="impute")[0].item()
-    )
-    leaf = torch.full((1, 4, 1, 1), 3.0, requires_grad=True)
-    one = dataclasses.replace(one, led_logit=leaf, led=torch.sigmoid(leaf))
-    pretext_loss(one, labels, mask, AZ, masked="impute")[0].backward()
-    assert leaf.grad[0, 1].abs().item() == 0.0 and leaf.grad[0, 0].abs().item() > 0
-    with pytest.raises(ValueError, match="masked"):
-        pretext_loss(one, labels, mask, AZ, masked="zero")  # type: ignore[arg-type]
+    assert read[0] < 0
+    # The LED maps' own gradient is the paper's either way.
+    leaf = z.clone().requires_grad_()
+    out = ModelOutput(torch.zeros(1, 1, 2), torch.full((1, 1, 2), 0.5), torch.zeros(1, 1, 2),
+                      torch.ones(1, 1, 2), leaf.reshape(1, 1, 1, 2),
+                      torch.sigmoid(leaf).reshape(1, 1, 1, 2))  # fmt: skip
+    args = (torch.tensor([[1.0]]), torch.ones(1, 1, dtype=torch.bool), torch.zeros(1))
+    (g_paper,) = torch.autograd.grad(pretext_loss(out, *args)[0], leaf, retain_graph=True)
+    (g_base,) = torch.autograd.grad(pretext_loss(out, *args, led_prior=prior)[0], leaf)
+    torch.testing.assert_close(g_paper, g_base)
+    assert uninformed_bce(torch.zeros(1, 1, 1, 1), prior).item() == pytest.approx(math.log(2))

@@ -12,7 +12,10 @@ from ledpretext.model import (
     LED_LOGIT,
     MODELS,
     P_LOGIT,
+    POOL,
     SIN,
+    Conv,
+    LedFCN,
     ModelConfig,
     P,
     build_model,
@@ -83,16 +86,23 @@ def test_config_builds_and_validates() -> None:
 
 
 def test_wide_variant_has_more_parameters_same_field() -> None:
-    base, wide = MODELS["cpu_160x90"](4), MODELS["cpu_160x90_wide"](4)
+    base, wide = MODELS["cpu_160x90"](4), MODELS["cpu_160x90"](4, width=2.0)
     assert receptive_field(base) == receptive_field(wide)
     assert count_parameters(wide) > 3 * count_parameters(base)
 
 
-@pytest.mark.parametrize("name", ["cpu_160x90", "cpu_128x72_flat"])
+# Kernels 1 high in the last layers: a field narrower up and down than across.
+FLAT_LAYERS = (Conv(8), POOL, Conv(16), POOL, Conv(16, (1, 3)), Conv(16, (1, 3), 2))
+
+
+@pytest.mark.parametrize("name", ["cpu_160x90", "flat"])
 def test_receptive_field_matches_gradient_support(name: str) -> None:
     """The analytic field equals the input span that reaches a central output cell, across and
     up and down (they differ where the kernels are not square)."""
-    model = MODELS[name](1, head_norm=False).eval()
+    if name == "flat":
+        model = LedFCN(FLAT_LAYERS, 1, head_norm=False).eval()
+    else:
+        model = MODELS[name](1, head_norm=False).eval()
     # Positive weights keep every ReLU open and average pools spread the gradient over the whole
     # window (a max-pool routes it to one pixel); neither changes the field's extent.
     for module_name, module in list(model.body.named_modules()):
@@ -149,7 +159,7 @@ def test_input_width_resizes_the_input_and_keeps_the_weights_and_the_field() -> 
 def test_p_gain_scales_only_the_position_logit() -> None:
     """p_gain = 1 / softmax temperature: same weights, position logit times the gain."""
     torch.manual_seed(0)
-    base = build_model(ModelConfig(builder="cpu_128x72", head_norm=False)).eval()
+    base = build_model(ModelConfig(builder="cpu_128x72", head_norm=False, p_gain=1.0)).eval()
     gained = build_model(ModelConfig(builder="cpu_128x72", head_norm=False, p_gain=4.0)).eval()
     gained.load_state_dict(base.state_dict())  # the gain is config, not a weight
     image = torch.rand(2, 3, 72, 128)

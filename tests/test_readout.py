@@ -18,28 +18,22 @@ from ledpretext.readout import (
     led_probabilities,
     normalize_p,
     position,
+    presence,
     wrap_angle,
 )
 
 
-@pytest.mark.parametrize("mode", ["softmax", "sum"])
-def test_normalized_map_sums_to_one(mode: str) -> None:
+def test_normalized_map_sums_to_one_and_follows_the_logits() -> None:
     logit = torch.randn(3, 5, 7) * 4
-    p_n = normalize_p(logit, torch.sigmoid(logit), mode)
+    p_n = normalize_p(logit)
     assert torch.allclose(p_n.sum(dim=(1, 2)), torch.ones(3), atol=1e-6)
     assert (p_n >= 0).all()
+    assert (p_n.flatten(1).argmax(1) == logit.flatten(1).argmax(1)).all()
 
 
-def test_softmax_temperature_sharpens() -> None:
-    logit = torch.randn(2, 4, 4)
-    hot = normalize_p(logit, torch.sigmoid(logit), "softmax", temperature=0.1)
-    cold = normalize_p(logit, torch.sigmoid(logit), "softmax", temperature=10.0)
-    assert (hot.flatten(1).amax(1) > cold.flatten(1).amax(1)).all()
-
-
-def test_unknown_mode_raises() -> None:
-    with pytest.raises(ValueError, match="p_norm"):
-        normalize_p(torch.zeros(1, 2, 2), torch.zeros(1, 2, 2), "max")  # type: ignore[arg-type]
+def test_presence_is_the_certainty_of_the_surest_led() -> None:
+    led_prob = torch.tensor([[0.5, 0.5, 0.5, 0.5], [0.5, 0.95, 0.4, 0.5], [0.02, 0.5, 0.5, 0.9]])
+    assert torch.allclose(presence(led_prob), torch.tensor([0.0, 0.9, 0.96]))
 
 
 def test_position_returns_cell_centre() -> None:
@@ -109,6 +103,7 @@ def test_readout_on_a_model_output() -> None:
         out = model(torch.rand(2, 3, 90, 160))
     res = Readout(stride=model.stride)(out)
     assert res.uv.shape == (2, 2) and res.psi.shape == (2,) and res.led_prob.shape == (2, 4)
+    assert res.presence.shape == (2,) and ((res.presence >= 0) & (res.presence <= 1)).all()
     assert (res.uv[:, 0] < 160).all() and (res.uv[:, 1] < 90).all()
     assert ((res.psi >= -math.pi) & (res.psi < math.pi)).all()
 
@@ -121,6 +116,7 @@ def _result(
         psi=torch.tensor([math.radians(psi_deg)]),
         led_prob=torch.tensor([leds]),
         p_n=p_n[None],
+        presence=presence(torch.tensor([leds])),
     )
 
 
@@ -136,8 +132,9 @@ def test_flip_average_cancels_an_offset_tied_to_the_image_side() -> None:
     assert torch.allclose(both.uv, torch.tensor([[40.0, 21.0]]))
     # Headings 30 and -(-50) = 50 deg: circular mean 40 deg.
     assert math.isclose(math.degrees(float(both.psi)), 40.0, abs_tol=1e-4)
-    # tl is read as the mirror's tr and vice versa.
+    # tl is read as the mirror's tr and vice versa; presence is that of the averaged LEDs.
     assert torch.allclose(both.led_prob, torch.tensor([[0.8, 0.2, 0.7, 0.3]]))
+    assert torch.allclose(both.presence, torch.tensor([0.6]))
     # P_n of the mirror image is flipped back: its mass at column 0 lands on column 3.
     assert math.isclose(float(both.p_n[0, 1, 0]), 0.5) and math.isclose(
         float(both.p_n[0, 1, 3]), 0.5

@@ -15,6 +15,7 @@ import pytest
 import torch
 
 from ledpretext.checkpoint import load_checkpoint, save_checkpoint
+from ledpretext.config import LossConfig, OptimConfig, TrainConfig
 from ledpretext.data import DataConfig, SplitConfig
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
 from ledpretext.evaluate import EvalConfig, evaluate, flip_permutation, load_model
@@ -22,11 +23,8 @@ from ledpretext.model import ModelConfig, build_model
 from ledpretext.robots import robomaster_s1
 from ledpretext.synth import SynthConfig, generate
 from ledpretext.train import (
-    LossConfig,
-    OptimConfig,
-    TrainConfig,
-    WeightAverage,
-    at_chance,
+    BatchSampler,
+    eligible,
     learning_rate,
     preflight,
     restart_epoch,
@@ -38,29 +36,41 @@ from ledpretext.train import (
 def tiny_recording(tmp_path_factory: pytest.TempPathFactory) -> Path:
     path = tmp_path_factory.mktemp("rec") / "tiny.mcap"
     generate(
-        SynthConfig(minutes=1.5, seed=3, width=160, height=90, peer_bias=0.8), path, progress=False
+        SynthConfig(minutes=1.5, seed=3, width=160, height=90, peer_bias=0.8, led_period_s=1.0),
+        path,
+        progress=False,
     )
     return path
 
 
 def tiny_config(recording: Path, run_dir: Path, **loss) -> TrainConfig:
+    """One stage (no recipe) of two epochs on the tiny recording."""
     return TrainConfig(
+        recipe="none",
         data=DataConfig(
             recordings=(recording,),
             split=SplitConfig(block_s=15, val_share=0.2, test_share=0.2, guard_s=1),
         ),
         model=ModelConfig(builder="cpu_128x72"),
         loss=LossConfig(**loss),
-        optim=OptimConfig(epochs=2, batch_size=16, lr=3e-3, warmup_epochs=0.2),
+        optim=OptimConfig(epochs=2, batch_size=16, lr=3e-3, warmup_epochs=0.2, restart_steps=0),
         run_dir=run_dir,
         progress=False,
     )
 
 
+@pytest.fixture
+def every_epoch_eligible(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Two epochs on a tiny recording do not leave chance; tests of other things select anyway."""
+    monkeypatch.setattr("ledpretext.train.eligible", lambda config, loss: True)
+
+
 @pytest.fixture(scope="module")
 def trained_run(tiny_recording: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
     run_dir = tmp_path_factory.mktemp("run")
-    train(tiny_config(tiny_recording, run_dir))
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr("ledpretext.train.eligible", lambda config, loss: True)
+        train(tiny_config(tiny_recording, run_dir))
     return run_dir
 
 
@@ -72,25 +82,28 @@ def test_smoke_training_writes_metrics_and_the_loss_decreases(trained_run: Path)
     metrics = read_metrics(trained_run)
     assert [m["epoch"] for m in metrics] == [1, 2]
     assert metrics[1]["train_loss"] < metrics[0]["train_loss"]
-    assert {"val_loss", "train_pretext", "lr", "seconds"} <= set(metrics[0])
+    assert {"val_loss", "train_pretext", "train_led_mil", "lr", "seconds"} <= set(metrics[0])
     for name in ("best.safetensors", "last.safetensors", "checkpoints/epoch_002.safetensors"):
         assert (trained_run / name).is_file()
     assert json.loads((trained_run / "config.json").read_text())["loss"]["kind"] == "pretext"
+    # No pose metric in a Pretext run's log: it never sees a pose label.
+    assert not any(k.startswith("val_E_") for k in metrics[0])
 
 
 def test_checkpoint_round_trip_gives_identical_outputs(trained_run: Path, tmp_path: Path) -> None:
     ckpt = load_checkpoint(trained_run / "last.safetensors")
-    model, _ = load_model(ckpt)
+    model = load_model(ckpt)
     image = torch.rand(2, 3, 72, 128)
     again = save_checkpoint(
         tmp_path / "copy.safetensors", model, ckpt.config, ckpt.robot, ckpt.epoch
     )
-    model2, _ = load_model(load_checkpoint(again))
+    model2 = load_model(load_checkpoint(again))
     a, b = model(image), model2(image)
     for key in ("p", "sin", "cos", "led"):
         assert torch.equal(a[key], b[key])
     assert ckpt.robot.led_names == ("bf", "bb", "tl", "tr")
     assert ckpt.config["model"]["builder"] == "cpu_128x72"
+    assert ckpt.provenance == {"recipe": "none", "stage": "base", "stage_index": 1, "stages": 1}
 
 
 def test_evaluate_writes_per_sample_table_and_summary(
@@ -101,19 +114,12 @@ def test_evaluate_writes_per_sample_table_and_summary(
     )
     table = pd.read_parquet(trained_run / "eval" / "test" / "per_sample.parquet")
     assert len(table) > 0 and table["visible"].any()
-    for column in (
-        "row",
-        "u_true",
-        "u_pred",
-        "psi_true",
-        "psi_pred",
-        "E_uv",
-        "E_psi",
-        "led_bf_prob",
-    ):
+    for column in ("row", "u_true", "u_pred", "psi_true", "psi_pred", "E_uv", "E_psi",
+                   "led_bf_prob", "presence"):  # fmt: skip
         assert column in table
     assert summary["E_uv_median_lo"] <= summary["E_uv_median"] <= summary["E_uv_median_hi"]
     assert table.loc[~table["visible"], "E_uv"].isna().all()
+    assert table["presence"].between(0, 1).all() and 0 <= summary["presence_auc"] <= 1
     # Errors are in the recording's pixels: predictions lie inside its 160x90 image.
     assert table["u_pred"].between(0, 160).all() and table["v_pred"].between(0, 90).all()
 
@@ -144,6 +150,55 @@ def test_flip_needs_mirror_partners(trained_run: Path) -> None:
     assert info.value.field == "flip_tta"
 
 
+def test_a_pretext_run_receives_no_pose_column(
+    tiny_recording: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Neither training nor model selection of a Pretext run sees u, v, psi, distance,
+    visibility, facing or any motion-capture pose: the frames it loads carry none, and no batch
+    its losses read has one."""
+    import ledpretext.train as training
+    from ledpretext.data import LED_ONLY_COLUMNS
+
+    loaded, batches = [], []
+    real_load, real_loss = training.load_frames, training.compute_loss
+
+    def spy_load(*args, **kwargs):
+        frames = real_load(*args, **kwargs)
+        loaded.append(frames)
+        return frames
+
+    def spy_loss(ctx, out, batch, epoch, training=True):
+        batches.append(set(batch))
+        return real_loss(ctx, out, batch, epoch, training)
+
+    monkeypatch.setattr(training, "load_frames", spy_load)
+    monkeypatch.setattr(training, "compute_loss", spy_loss)
+    train(tiny_config(tiny_recording, tmp_path / "run"))
+    assert len(loaded) == 2  # the training and the validation split
+    for frames in loaded:
+        assert not frames.has_pose
+        assert frames.u is frames.v is frames.psi is frames.visible is frames.facing is None
+        leds = {c for c in frames.table.columns if c.startswith("led_") and c != "led_age_s"}
+        assert set(frames.table.columns) <= set(LED_ONLY_COLUMNS) | leds
+        for forbidden in ("u", "v", "psi", "depth", "visible", "cam_x", "peer_x", "facing_bf"):
+            assert forbidden not in frames.table.columns
+    assert batches and all(keys == {"image", "leds", "led_mask"} for keys in batches)
+
+
+def test_selection_never_picks_an_epoch_at_chance(tiny_recording: Path, tmp_path: Path) -> None:
+    config = tiny_config(tiny_recording, tmp_path / "run")
+    chance = math.log(2) / 4
+    assert eligible(config, 0.9 * chance) and not eligible(config, 0.99 * chance)
+    assert eligible(dataclasses.replace(config, loss=LossConfig(kind="upperbound")), 5.0)
+    # Two epochs on 1.5 minutes do not leave chance: best.safetensors is then the last epoch,
+    # said so in the log and the stage record.
+    config.optim.chance_ratio = 0.05
+    train(config)
+    assert load_checkpoint(tmp_path / "run" / "best.safetensors").epoch == 2
+    stages = json.loads((tmp_path / "run" / "stages.json").read_text())["stages"]
+    assert stages[0]["never_left_chance"] is True and stages[0]["best_epoch"] == 2
+
+
 def test_resume_continues_from_the_last_epoch(tiny_recording: Path, tmp_path: Path) -> None:
     config = tiny_config(tiny_recording, tmp_path / "run")
     config.optim.epochs = 1
@@ -162,9 +217,9 @@ def test_a_cancel_while_saving_waits_until_the_epoch_is_saved(
 
     def on_term(signum: int, _frame: object) -> None:
         optim = run_dir / "last.optim.pt"
-        seen.append(
-            (signum, optim.is_file() and torch.load(optim, weights_only=True)["epoch"] == 1)
-        )
+        stages = json.loads((run_dir / "stages.json").read_text())["stages"]
+        saved = optim.is_file() and torch.load(optim, weights_only=True)["epoch"] == 1
+        seen.append((signum, saved and stages[0]["done"] == 1))
 
     def save_then_cancel(path: Path, *args, **kwargs) -> None:
         save_checkpoint(path, *args, **kwargs)
@@ -177,7 +232,7 @@ def test_a_cancel_while_saving_waits_until_the_epoch_is_saved(
         config = tiny_config(tiny_recording, run_dir)
         config.optim.epochs = 1
         train(config)
-        # Delivered once, after the optimizer state of the same epoch was written.
+        # Delivered once, after the optimizer state and the stage record of the epoch were written.
         assert seen == [(signal.SIGTERM, True)]
         assert signal.getsignal(signal.SIGTERM) is on_term  # and the handler is back
     finally:
@@ -185,74 +240,36 @@ def test_a_cancel_while_saving_waits_until_the_epoch_is_saved(
 
 
 def test_resume_refuses_weights_and_optimizer_state_of_different_epochs(
-    tiny_recording: Path, tmp_path: Path
+    tiny_recording: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    import ledpretext.train as training
+
     run_dir = tmp_path / "run"
     config = tiny_config(tiny_recording, run_dir)
-    config.optim.epochs = 2
-    train(config)
+    config.optim.epochs = 3
+
+    def stop_after_two(*args, **kwargs):
+        real_save(*args, **kwargs)
+        if args[5] == 2:  # global epoch
+            raise KeyboardInterrupt
+
+    real_save = training._save
+    monkeypatch.setattr(training, "_save", stop_after_two)
+    with pytest.raises(KeyboardInterrupt):
+        train(config)
+    monkeypatch.setattr(training, "_save", real_save)
     state = torch.load(run_dir / "last.optim.pt", weights_only=True)
     torch.save({**state, "epoch": 1}, run_dir / "last.optim.pt")  # a save cut by SIGKILL
-    config.optim.epochs, config.resume = 3, True
+    config.resume = True
     with pytest.raises(CheckpointError, match="epoch 2 but last.optim.pt is epoch 1"):
         train(config)
     (run_dir / "last.optim.pt").unlink()
     with pytest.raises(CheckpointError, match="optimizer state is missing"):
         train(config)
     assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2]  # nothing trained on a mix
-
-
-def test_weight_average_warms_up_then_averages() -> None:
-    model = build_model(ModelConfig(builder="cpu_128x72"))
-    ema = WeightAverage(model, decay=0.99)
-    start = {k: v.clone() for k, v in ema.module.state_dict().items()}
-    with torch.no_grad():
-        for param in model.parameters():
-            param.add_(1.0)
-    ema.update(model)  # decay min(0.99, 2 / 11): mostly the new weights
-    name = next(k for k, v in start.items() if v.is_floating_point() and "weight" in k)
-    moved = ema.module.state_dict()[name] - start[name]
-    assert torch.allclose(moved, torch.full_like(moved, 9 / 11), atol=1e-6)
-    ema.updates = 10_000  # late in a schedule: the decay is the configured one
-    before = ema.module.state_dict()[name].clone()
-    with torch.no_grad():
-        for param in model.parameters():
-            param.add_(1.0)
-    ema.update(model)
-    gap = model.state_dict()[name] - before
-    step = ema.module.state_dict()[name] - before
-    assert torch.allclose(step, 0.01 * gap, atol=1e-5)
-    assert not any(p.requires_grad for p in ema.module.parameters())
-
-
-def test_training_with_weight_averaging_saves_the_average_and_resumes(
-    tiny_recording: Path, tmp_path: Path
-) -> None:
-    run_dir = tmp_path / "run"
-    config = tiny_config(tiny_recording, run_dir)
-    config.optim.epochs, config.optim.ema_decay = 1, 0.9
-    train(config)
-    average = load_checkpoint(run_dir / "last.safetensors").state_dict
-    trained = load_checkpoint(run_dir / "last.train.safetensors").state_dict
-    # The saved model is the average, not the optimizer's weights (they differ after one epoch).
-    assert any(
-        not torch.equal(average[k], trained[k]) for k in average if average[k].is_floating_point()
-    )
-    best = load_checkpoint(run_dir / "best.safetensors").state_dict  # epoch 1 is the best so far
-    assert all(torch.equal(best[k], average[k]) for k in average)
-    config.optim.epochs, config.resume = 2, True
-    train(config)
-    assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2]
-    # Resumed without averaging, it continues from the optimizer's weights, and from then on
-    # last.safetensors holds them.
-    config.optim.ema_decay, config.optim.epochs = 0.0, 3
-    train(config)
-    assert not (run_dir / "last.train.safetensors").exists()
+    torch.save(state, run_dir / "last.optim.pt")
+    train(config)  # the right state: it goes on
     assert [m["epoch"] for m in read_metrics(run_dir)] == [1, 2, 3]
-    # A run without the optimizer's weights (trained without averaging) cannot resume with it.
-    config.optim.ema_decay, config.optim.epochs = 0.9, 4
-    with pytest.raises(CheckpointError, match="last.train.safetensors"):
-        train(config)
 
 
 def test_a_run_still_at_chance_restarts_from_fresh_weights(
@@ -267,7 +284,7 @@ def test_a_run_still_at_chance_restarts_from_fresh_weights(
     rows = read_metrics(tmp_path / "run")
     assert [(m["attempt"], m["epoch"]) for m in rows] == [(0, 1), (1, 1), (1, 2)]
     assert rows[0]["train_loss"] != rows[1]["train_loss"]  # other weights, other batches
-    assert json.loads((tmp_path / "run" / "attempt.json").read_text()) == {"attempt": 1}
+    assert json.loads((tmp_path / "run" / "stages.json").read_text())["attempt"] == 1
     assert json.loads((tmp_path / "run" / "progress.json").read_text())["attempt"] == 1
     saved = sorted(p.name for p in (tmp_path / "run" / "checkpoints").iterdir())
     assert saved == ["epoch_001.safetensors", "epoch_002.safetensors"]
@@ -278,37 +295,41 @@ def test_a_run_still_at_chance_restarts_from_fresh_weights(
     assert len(read_metrics(tmp_path / "run")) == 3
 
 
-def test_the_chance_test_reads_the_paper_loss_at_the_first_epoch_past_restart_steps() -> None:
-    config = TrainConfig(optim=OptimConfig(epochs=10, restart_steps=500, chance_ratio=0.97))
-    chance = math.log(2) / 4
-    assert restart_epoch(config.optim, 273) == 2 and restart_epoch(config.optim, 40) == 13
-    assert at_chance(config, 2, chance, 4, 273)
-    assert not at_chance(config, 2, 0.9 * chance, 4, 273)  # it left chance
-    assert not at_chance(config, 1, chance, 4, 273)  # too early to tell
-    assert not at_chance(config, 2, None, 4, 273)  # no validation split: nothing to judge by
-    assert not at_chance(config, 2, chance, 4, 40)  # 80 steps: too early
-    config.optim.epochs = 2  # nothing left to restart into
-    assert not at_chance(config, 2, chance, 4, 273)
-    config.optim.epochs, config.loss.kind = 10, "upperbound"  # ln 2 / n is the pretext's chance
-    assert not at_chance(config, 2, chance, 4, 273)
+def test_the_restart_test_reads_the_first_epoch_past_restart_steps() -> None:
+    o = OptimConfig(epochs=10, restart_steps=500)
+    assert restart_epoch(o, 273) == 2 and restart_epoch(o, 40) == 13 and restart_epoch(o, 600) == 1
 
 
 def test_upperbound_trains_on_pose_labels(tiny_recording: Path, tmp_path: Path) -> None:
     config = tiny_config(tiny_recording, tmp_path / "ub", kind="upperbound")
     config.optim.epochs = 1
+    config.data.only_visible = True
     train(config)
     metrics = read_metrics(tmp_path / "ub")
-    assert "train_position" in metrics[0] and "train_heading" in metrics[0]
+    assert "train_position" in metrics[0] and "val_E_uv_px640" in metrics[0]
 
 
 def test_invalid_configs_name_the_field(tiny_recording: Path, tmp_path: Path) -> None:
-    config = tiny_config(tiny_recording, tmp_path / "bad")
-    config.optim.epochs = -1
-    with pytest.raises(ConfigError, match="optim.epochs"):
-        train(config)
+    for change, field in [
+        ({"optim": OptimConfig(epochs=-1)}, "optim.epochs"),
+        ({"optim": OptimConfig(batch_size=15)}, "optim.batch_size"),  # pairs need an even batch
+        (
+            {"data": DataConfig(recordings=(tiny_recording,), only_visible=True)},
+            "data.only_visible",
+        ),
+        ({"recipe": "fast"}, "recipe"),
+        ({"seed": -1}, "seed"),
+        ({"threads": -5}, "threads"),
+        ({"device": "x"}, "device"),
+    ]:
+        config = dataclasses.replace(tiny_config(tiny_recording, tmp_path / "bad"), **change)
+        with pytest.raises(ConfigError) as err:
+            train(config)
+        assert err.value.field == field
     config = tiny_config(tmp_path / "missing.mcap", tmp_path / "bad")
     with pytest.raises(ConfigError, match="no such recording"):
         train(config)
+    assert not (tmp_path / "bad" / "metrics.jsonl").exists()
 
 
 def test_checkpoint_errors_are_clear(
@@ -328,7 +349,7 @@ def test_checkpoint_errors_are_clear(
     with pytest.raises(CheckpointError, match="LED layout mismatch"):
         evaluate(EvalConfig(checkpoint=path, recordings=(tiny_recording,), progress=False))
     # The architecture recorded in the config does not fit the weights.
-    model, _ = load_model(ckpt)
+    model = load_model(ckpt)
     wrong = dict(ckpt.config, model=dict(ckpt.config["model"], builder="cpu_320x180"))
     path = save_checkpoint(tmp_path / "arch.safetensors", model, wrong, ckpt.robot, 1)
     with pytest.raises(CheckpointError, match="do not fit architecture"):
@@ -360,6 +381,78 @@ def test_learning_rate_schedule_warms_up_then_decays() -> None:
     assert all(a >= b for a, b in zip(lrs[100:], lrs[101:], strict=False))
 
 
+def test_pretext_batches_are_pairs_of_frames_with_other_led_states() -> None:
+    partners = np.array([3, -1, 0, 0, 2, 1])
+    sampler = BatchSampler(6, 4, partners)
+    assert sampler.pairs == 2 and sampler.steps == 1
+    (idx,) = list(sampler.epoch(torch.Generator().manual_seed(0)))
+    first, second = idx[:2], idx[2:]
+    assert (partners[first.numpy()] >= 0).all() and (
+        second == torch.as_tensor(partners)[first]
+    ).all()
+    lone = BatchSampler(6, 4, np.full(6, -1))  # no frame has a partner: frames one by one
+    assert lone.pairs == 0 and len(next(lone.epoch(torch.Generator())).unique()) == 4
+
+
+# --- recipes: several stages in one run folder ---
+
+
+def test_a_recipe_trains_its_stages_in_one_run_folder(
+    tiny_recording: Path, tmp_path: Path, every_epoch_eligible: None
+) -> None:
+    from ledpretext.recipes import first_stage
+
+    run_dir = tmp_path / "cpu"
+    config = first_stage("cpu", tiny_config(tiny_recording, run_dir))
+    config.optim = dataclasses.replace(config.optim, epochs=1, batch_size=16, restart_steps=0)
+    config.stage = ("wide.optim.epochs=1", "2.model.input_width=96")
+    best = train(config)
+    rows = read_metrics(run_dir)
+    assert [(m["epoch"], m["stage"]) for m in rows] == [(1, "base"), (2, "wide")]
+    wide = load_checkpoint(best)
+    assert wide.epoch == 2 and wide.provenance["stage"] == "wide"
+    assert wide.config["model"]["input_width"] == 96 and wide.config["loss"]["clamp"] == "shifted"
+    assert load_model(wide).input_size == (96, 54)
+    base = load_checkpoint(run_dir / "checkpoints" / "epoch_001.safetensors")
+    assert base.provenance == {"recipe": "cpu", "stage": "base", "stage_index": 1, "stages": 2}
+    assert json.loads((run_dir / "progress.json").read_text())["epochs"] == 2
+    # The second stage started from the first's best weights (a fresh network differs far more).
+    assert float(rows[1]["train_loss"]) < float(rows[0]["train_loss"]) + 0.05
+    # Resuming the finished run trains nothing more.
+    config.resume = True
+    train(config)
+    assert len(read_metrics(run_dir)) == 2
+
+
+def test_a_resumed_recipe_run_goes_on_with_the_next_stage(
+    tiny_recording: Path,
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    every_epoch_eligible: None,
+) -> None:
+    import ledpretext.train as training
+    from ledpretext.recipes import first_stage
+
+    run_dir = tmp_path / "cpu"
+    config = first_stage("cpu", tiny_config(tiny_recording, run_dir))
+    config.optim = dataclasses.replace(config.optim, epochs=1, batch_size=16, restart_steps=0)
+    config.stage = ("wide.optim.epochs=1",)
+    real = training._train_stage
+
+    def first_only(plan, *args, **kwargs):
+        if plan.index == 1:
+            raise KeyboardInterrupt  # killed between the stages
+        return real(plan, *args, **kwargs)
+
+    monkeypatch.setattr(training, "_train_stage", first_only)
+    with pytest.raises(KeyboardInterrupt):
+        train(config)
+    monkeypatch.setattr(training, "_train_stage", real)
+    config.resume = True
+    train(config)
+    assert [(m["epoch"], m["stage"]) for m in read_metrics(run_dir)] == [(1, "base"), (2, "wide")]
+
+
 # --- what launchers use: the CLI with a config file, preflight checks, progress ---
 
 
@@ -375,19 +468,32 @@ def test_cli_train_takes_a_config_file_and_flags_override_it(
     path.write_text(json.dumps(to_dict(config)))
     assert main(["train", "--config-file", str(path), "--optim.epochs", "1"]) == 0
     assert [m["epoch"] for m in read_metrics(tmp_path / "cli")] == [1]
-    assert "epoch 1: train_loss" in capsys.readouterr().out  # one line per epoch on stdout
+    out = capsys.readouterr().out
+    assert "stage 1/1 base: pretext, 1 epochs" in out
+    assert "epoch 1/1 [base]: train_loss" in out  # one line per epoch on stdout
     assert main(["train", "--config-file", str(tmp_path / "missing.json")]) == 2
     assert "--config-file: cannot read" in capsys.readouterr().err
     with pytest.raises(SystemExit) as exit_:  # the flags tyro makes for nested configs
         main(["train", "--help"])
     assert exit_.value.code == 0
     shown = capsys.readouterr().out
-    assert "--data.recordings" in shown and "--optim.epochs" in shown and "--seed" in shown
+    assert "--data.recordings" in shown and "--optim.epochs" in shown and "--recipe" in shown
+
+
+def test_cli_recipe_sets_the_first_stages_defaults_and_flags_still_win(
+    tiny_recording: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from ledpretext.cli import main
+
+    args = ["train", "--recipe", "paper", "--data.recordings", str(tiny_recording),
+            "--optim.epochs", "0", "--run-dir", str(tmp_path / "p")]  # fmt: skip
+    assert main(args) == 2  # refused before any frame: the epochs flag won over the recipe's 40
+    assert "optim.epochs" in capsys.readouterr().err
+    assert main([*args[:-4], "--stage", "wide.optim.epochs=1"]) == 2
+    assert "no stage 'wide'" in capsys.readouterr().err  # the paper recipe has one stage
 
 
 def test_preflight_refuses_what_train_would_refuse_before_decoding(tiny_recording: Path) -> None:
-    from ledpretext.train import preflight
-
     config = tiny_config(tiny_recording, Path("unused"))
     assert preflight(config).led_names == ("bf", "bb", "tl", "tr")
     config.optim.batch_size = 100_000
@@ -399,13 +505,20 @@ def test_preflight_refuses_what_train_would_refuse_before_decoding(tiny_recordin
     with pytest.raises(ConfigError) as err:
         preflight(config)
     assert err.value.field == "data.recordings"
+    config = dataclasses.replace(
+        tiny_config(tiny_recording, Path("unused")), recipe="cpu", stage=("wide.optim.lr=-1",)
+    )
+    with pytest.raises(ConfigError, match="stage wide: optim.lr") as err:
+        preflight(config)
+    assert err.value.field == "stage"
 
 
 def test_training_reports_its_progress(trained_run: Path, tmp_path: Path) -> None:
-    from ledpretext.train import ProgressLog
+    from ledpretext.progress import ProgressLog
 
     progress = json.loads((trained_run / "progress.json").read_text())
     assert progress["phase"] == "done" and progress["epochs"] == 2
+    assert progress["stage"] == "base" and progress["stages"] == 1
     steps = [json.loads(x) for x in (trained_run / "steps.jsonl").read_text().splitlines()]
     assert steps and steps[-1]["epoch"] == 2 and steps[-1]["step"] == steps[-1]["steps"]
     log = ProgressLog(tmp_path, epochs=3, interval_s=3600)  # writes at phase changes, epoch ends
@@ -423,12 +536,13 @@ def test_eval_preflight_and_checkpoint_epoch(trained_run: Path, tiny_recording: 
     import io
 
     from ledpretext.checkpoint import checkpoint_epoch
-    from ledpretext.evaluate import point_plot, preflight, table_one
+    from ledpretext.evaluate import point_plot, table_one
+    from ledpretext.evaluate import preflight as eval_preflight
 
     assert checkpoint_epoch(trained_run / "last.safetensors") == 2
     with pytest.raises(CheckpointError):
         checkpoint_epoch(trained_run / "metrics.jsonl")
-    ckpt = preflight(EvalConfig(checkpoint=trained_run / "best.safetensors"))
+    ckpt = eval_preflight(EvalConfig(checkpoint=trained_run / "best.safetensors"))
     assert ckpt.robot.led_names == ("bf", "bb", "tl", "tr")
     for config, field in [
         (EvalConfig(checkpoint=trained_run / "best.safetensors", bootstrap=0), "bootstrap"),
@@ -442,7 +556,7 @@ def test_eval_preflight_and_checkpoint_epoch(trained_run: Path, tiny_recording: 
         ),  # fmt: skip
     ]:
         with pytest.raises(ConfigError) as err:
-            preflight(config)
+            eval_preflight(config)
         assert err.value.field == field
     rng = np.random.default_rng(0)
     table = pd.DataFrame(
@@ -475,7 +589,7 @@ def test_fine_tuning_starts_from_the_checkpoints_weights(
 
 
 def test_fine_tuning_at_another_input_width_reads_frames_at_that_size(
-    trained_run: Path, tiny_recording: Path, tmp_path: Path
+    trained_run: Path, tiny_recording: Path, tmp_path: Path, every_epoch_eligible: None
 ) -> None:
     config = dataclasses.replace(
         tiny_config(tiny_recording, tmp_path / "wide"),
@@ -485,7 +599,7 @@ def test_fine_tuning_at_another_input_width_reads_frames_at_that_size(
     )
     train(config)
     ckpt = load_checkpoint(tmp_path / "wide" / "best.safetensors")
-    model, _ = load_model(ckpt)
+    model = load_model(ckpt)
     assert model.input_size == (96, 54)  # evaluation and the dashboard decode at this size
     summary = evaluate(EvalConfig(checkpoint=ckpt.path, progress=False, bootstrap=10))
     assert summary["n_visible"] > 0
@@ -496,7 +610,7 @@ def test_fine_tuning_refuses_a_checkpoint_that_does_not_fit(
 ) -> None:
     base = tiny_config(tiny_recording, tmp_path / "run")
     ckpt = load_checkpoint(trained_run / "last.safetensors")
-    model, _ = load_model(ckpt)
+    model = load_model(ckpt)
     # Another network: the error names the differing field, before any frame is decoded.
     wider = dict(ckpt.config, model=dict(ckpt.config["model"], builder="cpu_160x90"))
     other = save_checkpoint(tmp_path / "other.safetensors", model, wider, ckpt.robot, 1)
@@ -531,71 +645,21 @@ def test_fine_tuning_refuses_a_checkpoint_that_does_not_fit(
         assert err.value.field == "init_from"
 
 
-def test_flip_consistency_trains_on_mirrored_pairs(tiny_recording: Path, tmp_path: Path) -> None:
-    from ledpretext.augment import mirror_permutation_for
-    from ledpretext.train import flip_pairs, with_mirrors
-
-    config = tiny_config(tiny_recording, tmp_path / "run", flip_consistency=1.0)
-    config.optim.epochs = 1
-    assert flip_pairs(config.loss, 16, epoch=0.0) == 4 and flip_pairs(LossConfig(), 16, 0.0) == 0
-    later = LossConfig(flip_consistency=1.0, flip_start_epochs=2.0)
-    assert flip_pairs(later, 16, epoch=1.5) == 0 and flip_pairs(later, 16, epoch=2.0) == 4
-    robot = robomaster_s1("RM1")
-    mirror = torch.as_tensor(mirror_permutation_for(robot))
-    g = torch.Generator().manual_seed(0)
-    batch = {
-        "image": torch.rand(3, 3, 8, 12, generator=g),
-        "leds": torch.tensor([[1.0, 0, 1, 0], [0, 1, 0, 1], [1, 1, 0, 0]]),
-        "led_mask": torch.tensor([[True, True, True, False]] * 3),
-        "u": torch.tensor([2.0, 5.0, 7.0]),
-        "v": torch.tensor([1.0, 2.0, 3.0]),
-        "psi": torch.tensor([0.5, -1.0, 3.0]),
-        "visible": torch.tensor([True, True, False]),
-    }
-    both = with_mirrors(batch, 2, mirror)
-    assert len(both["image"]) == 5
-    assert torch.equal(both["image"][3], batch["image"][0].flip(-1))
-    assert both["u"][3:].tolist() == [10.0, 7.0] and both["v"][3:].tolist() == [1.0, 2.0]
-    assert both["psi"][3].item() == pytest.approx(-0.5)
-    tl, tr = robot.led_names.index("tl"), robot.led_names.index("tr")
-    assert (
-        both["leds"][3, tl] == batch["leds"][0, tr] and both["leds"][3, tr] == batch["leds"][0, tl]
-    )
-    assert both["led_mask"][3, tl] == batch["led_mask"][0, tr]
-    train(config)
-    (metrics,) = read_metrics(tmp_path / "run")
-    assert metrics["train_flip_p"] >= 0 and metrics["train_flip_heading"] >= 0
-    # Without flip augmentation the term still finds the LEDs' mirror partners.
-    bad = dataclasses.replace(config, augment=dataclasses.replace(config.augment, hflip_p=0.0))
-    assert preflight(bad) is not None  # the recording's LEDs do mirror
-
-
 def test_the_clamp_switches_to_shifted_and_selection_starts_over(
-    tiny_recording: Path, tmp_path: Path
+    tiny_recording: Path, tmp_path: Path, every_epoch_eligible: None
 ) -> None:
-    from ledpretext.data import led_layout, load_frames
-    from ledpretext.recording import Recording
-    from ledpretext.train import clamp_at, validate
+    from ledpretext.train import clamp_at
 
     switching = LossConfig(shifted_from_epoch=1)
     assert [clamp_at(switching, e) for e in (0, 1, 7)] == ["relu", "shifted", "shifted"]
-    assert clamp_at(LossConfig(), 7) == "relu"
+    assert clamp_at(LossConfig(shifted_from_epoch=0), 7) == "relu"
     config = tiny_config(tiny_recording, tmp_path / "run", shifted_from_epoch=1)
     train(config)
     metrics = read_metrics(tmp_path / "run")
     # Model selection starts over at the switch: the best checkpoint is the shifted epoch's,
     # whatever the relu epoch's loss was (the two losses differ in value).
     assert load_checkpoint(tmp_path / "run" / "best.safetensors").epoch == 2
-    # And that epoch's validation loss is the shifted-clamp loss of its weights, not relu's.
-    model, _ = load_model(load_checkpoint(tmp_path / "run" / "last.safetensors"))
-    with Recording.open(tiny_recording) as rec:
-        val = load_frames([rec], config.data, "val", model.input_size, progress=False)
-        azimuths = torch.as_tensor(led_layout([rec]).led_azimuths, dtype=torch.float32)
-    model = model.to(memory_format=torch.channels_last)
-    shifted = validate(model, val, config, azimuths, torch.device("cpu"), epoch=1)
-    relu = validate(model, val, config, azimuths, torch.device("cpu"), epoch=0)
-    assert metrics[1]["val_loss"] == pytest.approx(shifted["val_loss"], rel=1e-4)
-    assert shifted["val_loss"] != pytest.approx(relu["val_loss"], rel=1e-4)
+    assert metrics[1]["val_loss"] != metrics[0]["val_loss"]
     bad = tiny_config(tiny_recording, tmp_path / "bad", shifted_from_epoch=-1)
     with pytest.raises(ConfigError, match="shifted_from_epoch"):
         train(bad)

@@ -4,6 +4,7 @@ each one (state, progress, curves, log), live.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -29,10 +30,11 @@ from app.jobs.watch import (
     training_progress,
 )
 from ledpretext.checkpoint import checkpoint_epoch
+from ledpretext.config import TrainConfig
 from ledpretext.configio import from_dict, to_dict
 from ledpretext.errors import ConfigError
 from ledpretext.evaluate import EvalConfig
-from ledpretext.train import TrainConfig
+from ledpretext.recipes import StagePlan, stage_plans
 from ledpretext.train import preflight as train_preflight
 
 STEP_ROWS = 5000  # the most step-loss points a curve gets (the latest)
@@ -116,14 +118,16 @@ class Jobs:
             )
         done = checkpoint_epoch(last)
         config = from_dict(TrainConfig, job.config)
+        plans = stage_plans(config)
+        total = sum(p.config.optim.epochs for p in plans)
         if epochs is not None:
             if epochs <= done:
                 raise ConfigError(
                     f"the run has {done} epochs done; give more to continue it, got {epochs}",
                     field="optim.epochs",
                 )
-            config.optim.epochs = epochs
-        elif done >= config.optim.epochs:
+            config = with_total_epochs(config, plans, epochs)
+        elif done >= total:
             raise JobStateError(
                 f"run {job.out_dir!r} has done all its {done} epochs; give more epochs to "
                 "continue it"
@@ -326,3 +330,19 @@ def _elapsed(job: JobRecord, now: float) -> float | None:
 
 
 __all__ = ["Checked", "EvalConfig", "Jobs"]
+
+
+def with_total_epochs(config: TrainConfig, plans: list[StagePlan], epochs: int) -> TrainConfig:
+    """`config` with its last stage lengthened (or shortened) so that all stages take `epochs`."""
+    before = sum(p.config.optim.epochs for p in plans[:-1])
+    if epochs <= before:
+        raise ConfigError(
+            f"its stages before the last take {before} epochs; give more than that",
+            field="optim.epochs",
+        )
+    last = plans[-1]
+    if last.index == 0:
+        return dataclasses.replace(config, optim=dataclasses.replace(config.optim, epochs=epochs))
+    kept = tuple(s for s in config.stage if not s.startswith((f"{last.name}.optim.epochs=",
+                                                            f"{last.index + 1}.optim.epochs=")))  # fmt: skip
+    return dataclasses.replace(config, stage=(*kept, f"{last.name}.optim.epochs={epochs - before}"))

@@ -43,6 +43,16 @@ class FrameMaps:
     def grid(self) -> tuple[int, int]:
         return self.p.shape  # type: ignore[return-value]
 
+    @property
+    def presence(self) -> float:
+        """The "peer in view" score of the readout (`readout.presence`)."""
+        return float(readout.presence(torch.from_numpy(self.led_prob)[None])[0])
+
+    @property
+    def in_view(self) -> bool:
+        """Whether the model says the peer is in view (`readout.PRESENCE_THRESHOLD`)."""
+        return self.presence >= readout.PRESENCE_THRESHOLD
+
     def psi_map(self) -> np.ndarray:
         """Per-cell heading atan2(S, C) [rad]."""
         return np.arctan2(self.sin, self.cos)
@@ -81,7 +91,6 @@ class LoadedModel:
     path: Path
     checkpoint: Checkpoint
     model: LedFCN
-    p_norm: str
     self_mask: tuple[float, float, float, float] | None
     device: torch.device
     lock: threading.Lock = field(default_factory=threading.Lock)
@@ -105,7 +114,7 @@ class LoadedModel:
         batch = self.preprocess(jpegs).to(self.device)
         with self.lock:  # one forward at a time per model: CPU threads are few
             out = self.model(batch)
-        p_n = readout.normalize_p(out.p_logit, out.p, self.p_norm)  # type: ignore[arg-type]
+        p_n = readout.normalize_p(out.p_logit)
         uv = readout.position(out.p_logit, self.model.stride)
         psi = readout.heading(p_n, out.sin, out.cos)
         led_prob = readout.led_probabilities(p_n, out.led)
@@ -135,7 +144,7 @@ def load(path: Path, device: str | torch.device = "cpu") -> LoadedModel:
     """Load a checkpoint file for inference (raises CheckpointError with a one-line message)."""
     ckpt = load_checkpoint(path)
     device = torch.device(device)
-    model, p_norm = load_model(ckpt, device)
+    model = load_model(ckpt, device)
     data = ckpt.config.get("data", {})
     mask = data["self_mask"] if "self_mask" in data else DataConfig().self_mask
     self_mask = None if mask is None else tuple(float(x) for x in mask)
@@ -143,7 +152,6 @@ def load(path: Path, device: str | torch.device = "cpu") -> LoadedModel:
         path=Path(path),
         checkpoint=ckpt,
         model=model,
-        p_norm=p_norm,
         self_mask=self_mask,  # type: ignore[arg-type]
         device=device,
     )

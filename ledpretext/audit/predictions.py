@@ -319,14 +319,14 @@ def _predict(
     """(len(rows), 3 + n + 2) readouts of one checkpoint, in recording pixels; with `mirror` (the
     LED mirror permutation) heading and LED probabilities are the test-time flip's."""
     device = torch.device(device)
-    model, p_norm = load_model(ckpt, device)
+    model = load_model(ckpt, device)
     mask = ckpt.config.get("data", {}).get("self_mask", DataConfig().self_mask)
     self_mask = None if mask is None else tuple(float(x) for x in mask)
     size = tuple(model.input_size)
     index = rec.index
     n_out = 5 + len(rec.led_names)
     result = np.full((len(rows), n_out), np.nan)
-    read = readout.Readout(model.stride, p_norm)  # type: ignore[arg-type]
+    read = readout.Readout(model.stride)
     for start in range(0, len(rows), batch_size):
         part = rows[start : start + batch_size]
         images, ok = [], []

@@ -136,7 +136,7 @@ class _Predictor:
         self.ckpt = load_checkpoint(config.checkpoint)
         for robot in rec.robots.values():
             check_led_layout(self.ckpt, robot, rec.path)
-        self.model, self.p_norm = load_model(self.ckpt, config.device)
+        self.model = load_model(self.ckpt, config.device)
         self.device = config.device
         data = self.ckpt.config.get("data", {})
         mask = data["self_mask"] if "self_mask" in data else DataConfig().self_mask
@@ -156,7 +156,7 @@ class _Predictor:
         batch = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0).to(self.device)
         with torch.no_grad():
             out = self.model(batch)
-        p_n = readout.normalize_p(out.p_logit, out.p, self.p_norm)  # type: ignore[arg-type]
+        p_n = readout.normalize_p(out.p_logit)
         uv = readout.position(out.p_logit, self.model.stride).cpu().numpy()
         psi = readout.heading(p_n, out.sin, out.cos).cpu().numpy()
         led_prob = readout.led_probabilities(p_n, out.led).cpu().numpy()
