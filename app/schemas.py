@@ -101,6 +101,8 @@ class Readout(BaseModel):
     v: float
     psi_deg: float
     led_prob: dict[str, float]
+    presence: float = Field(description='"peer in view" score in [0, 1]')
+    in_view: bool = Field(description="presence at least the threshold: the model sees a peer")
 
 
 class Truth(BaseModel):
@@ -240,6 +242,7 @@ class FormFieldInfo(BaseModel):
         "checkpoint",
         "exclusions",
         "numbers",
+        "strings",
     ]
     default: Any
     help: str = Field(description="the comment on the field in the dataclass' source")
@@ -247,6 +250,9 @@ class FormFieldInfo(BaseModel):
     choices: list[Any] | None = None
     nullable: bool = Field(description="an empty value means None")
     count: int | None = Field(default=None, description="numbers: how many")
+    advanced: bool = Field(
+        default=False, description="folded away: the recipe's value is what most runs want"
+    )
 
 
 class FormSection(BaseModel):

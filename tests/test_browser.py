@@ -96,7 +96,13 @@ def test_page_loads_with_recording_checkpoint_and_frame(page, site: Site) -> Non
     assert page.input_value("#recording") == site.recording
     assert page.input_value("#checkpoint") == site.checkpoint  # the evaluated best checkpoint
     assert page.get_attribute("#frame", "width") == "640"  # 160x90 upscaled for legibility
-    assert "frame 1/" in page.inner_text("#position")
+    # It opens on the first frame with the peer in view.
+    timeline = page.evaluate(
+        """async () => (await fetch(`/api/timeline?recording=${document.getElementById('recording')
+        .value}&camera=${document.getElementById('camera').value}`)).json()"""
+    )
+    first = timeline["visible"].index(True)
+    assert f"frame {first + 1}/" in page.inner_text("#position")
     assert page.errors == []
 
 

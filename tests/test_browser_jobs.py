@@ -66,7 +66,18 @@ def field(name: str) -> str:
     return f"#train-form .field[data-field='{name}'] :is(input, select)"
 
 
+def open_all_fields(page) -> None:
+    """Unfold every section's folded fields, as a user editing them does."""
+    page.eval_on_selector_all(
+        "#train-form details.advanced", "ds => ds.forEach(d => (d.open = true))"
+    )
+
+
 def fill_train_form(page, epochs: str) -> None:
+    if page.input_value(field("recipe")) != "none":  # one stage: exactly the fields below
+        page.select_option(field("recipe"), "none")
+        page.wait_for_selector("#train-form[data-recipe='none']", state="attached")
+    open_all_fields(page)
     page.fill("#train-name", RUN)
     page.check("#train-form .field[data-field='data.recordings'] input[value='tiny.mcap']")
     for name, value in [
@@ -89,10 +100,15 @@ def fill_train_form(page, epochs: str) -> None:
 def test_the_train_form_refuses_a_bad_value_next_to_its_field(page, server) -> None:
     _, services = server
     page.click(".tabs button[data-tab='train']")
-    # The form is the TrainConfig: every section and the fields the issue names are there.
-    for name in ("data.recordings", "data.split.val_share", "model.builder", "loss.kind",
-                 "loss.clamp", "optim.epochs", "optim.lr", "seed", "augment.hflip_p",
-                 "init_from"):  # fmt: skip
+    # The form is the TrainConfig: the recipe first, what a run is of unfolded, every other
+    # field folded under its section.
+    for name in ("recipe", "data.recordings", "seed", "init_from"):
+        assert page.is_visible(f"#train-form .field[data-field='{name}']"), name
+    for name in ("data.split.val_share", "model.builder", "loss.kind", "loss.clamp",
+                 "optim.epochs", "optim.lr", "augment.hflip_p"):  # fmt: skip
+        assert not page.is_visible(f"#train-form .field[data-field='{name}']"), name
+    open_all_fields(page)
+    for name in ("data.split.val_share", "model.builder", "optim.epochs", "augment.hflip_p"):
         assert page.is_visible(f"#train-form .field[data-field='{name}']"), name
     # Fine-tuning is optional: fresh weights unless a checkpoint of the runs folder is picked.
     init = "#train-form .field[data-field='init_from'] select"
@@ -153,7 +169,7 @@ def test_a_one_epoch_job_runs_to_100_percent_and_its_checkpoint_appears(page, se
         f".options].some(o => o.value === '{best}')"
     )
     page.wait_for_function(
-        "document.getElementById('job-log').textContent.includes('epoch 1: train_loss')"
+        "document.getElementById('job-log').textContent.includes('[base]: train_loss')"
     )
     page.wait_for_function("Number(document.getElementById('curve-loss').dataset.points) > 0")
     assert page.inner_text("#job-facts dd[data-fact='epoch']") == "1 / 1"

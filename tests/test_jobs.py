@@ -34,8 +34,8 @@ from app.jobs.watch import epoch_rows, read_jsonl, read_new_text, training_progr
 from app.main import create_app
 from app.settings import Settings
 from ledpretext.checkpoint import load_checkpoint
+from ledpretext.config import TrainConfig
 from ledpretext.errors import ConfigError
-from ledpretext.train import TrainConfig
 
 LOCAL = "http://127.0.0.1"
 WAIT_S = 900.0  # generous: jobs start a Python with torch, on a machine that may be busy
@@ -85,6 +85,7 @@ def train_config(ws: Workspace, epochs: int = 1, **extra: Any) -> dict[str, Any]
     """A tiny training: the site's recording, small splits and batches, one thread."""
     return merge(
         {
+            "recipe": "none",
             "data": {
                 "recordings": [ws.recording],
                 "split": {"block_s": 10, "val_share": 0.2, "test_share": 0.2, "guard_s": 1},
@@ -301,8 +302,17 @@ def test_reconciliation_judges_a_foreign_process_by_its_outputs(tmp_path: Path) 
 
 
 def test_the_train_form_is_generated_from_train_config() -> None:
-    fields = {f.path: f for f in train_form()}
+    form = train_form()
+    fields = {f.path: f for f in form}
     defaults = TrainConfig()
+    # The recipe comes first; the fields most runs leave at the recipe's values are folded.
+    assert form[0].path == "recipe" and "cpu" in form[0].choices and "paper" in form[0].choices
+    unfolded = [f.path for f in form if not f.advanced]
+    assert len(unfolded) <= 25 and {"recipe", "data.recordings", "seed"} <= set(unfolded)
+    assert fields["optim.lr"].advanced and fields["stage"].kind == "strings"
+    # Another recipe's form has that recipe's first stage as its defaults.
+    paper = {f.path: f for f in train_form("paper")}
+    assert paper["model.builder"].default == "paper" and paper["recipe"].default == "paper"
     assert fields["optim.epochs"].default == defaults.optim.epochs
     assert fields["optim.epochs"].help == "passes over the training split"  # the source comment
     assert fields["loss.kind"].kind == "choice" and fields["loss.kind"].choices == (
@@ -514,7 +524,7 @@ def test_a_tiny_training_runs_end_to_end_then_its_evaluation(workspace: Workspac
         assert done["state"] == "succeeded", (done["error"], log)
         assert done["exit_code"] == 0 and done["progress"]["fraction"] == 1.0
         assert log[0].startswith("$ ") and " -m ledpretext.cli train --config-file " in log[0]
-        assert any(line.startswith("epoch 2: train_loss") for line in log)
+        assert any(line.startswith("epoch 2/2 [base]: train_loss") for line in log)
         assert done["outputs"]["best"] == "e2e/best.safetensors"
         assert done["outputs"]["checkpoints"] == [
             "e2e/checkpoints/epoch_001.safetensors",
@@ -704,11 +714,18 @@ def test_job_endpoints_refuse_unknown_jobs_and_the_forms_are_served(workspace: W
         assert client.post("/api/jobs/0123456789ab/cancel").status_code == 404
         assert client.post("/api/jobs/0123456789ab/resume").status_code == 404
         form = client.get("/api/jobs/forms/train").json()
-        assert form["config"] == "ledpretext.train.TrainConfig"
+        assert form["config"] == "ledpretext.config.TrainConfig"
         sections = {s["name"]: s for s in form["sections"]}
-        assert list(sections) == ["data", "model", "loss", "optim", "augment", ""]
+        assert list(sections) == ["", "data", "model", "loss", "optim", "augment"]
         epochs = next(f for f in sections["optim"]["fields"] if f["path"] == "optim.epochs")
-        assert epochs["kind"] == "int" and epochs["default"] == 15
+        assert epochs["kind"] == "int" and epochs["default"] == 12 and epochs["advanced"]
+        paper = client.get("/api/jobs/forms/train", params={"recipe": "paper"}).json()
+        epochs = next(
+            f for s in paper["sections"] for f in s["fields"] if f["path"] == "optim.epochs"
+        )
+        assert epochs["default"] == 40
+        refused = client.get("/api/jobs/forms/train", params={"recipe": "fast"})
+        assert refused.status_code == 422 and refused.json()["field"] == "recipe"
         assert client.get("/api/jobs/forms/eval").json()["sections"][0]["fields"][0]["kind"] == (
             "checkpoint"
         )

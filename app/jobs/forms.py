@@ -21,12 +21,13 @@ from pathlib import Path
 from typing import Any
 
 from app.paths import NotListed, PathRefused, resolve_id
+from ledpretext.config import TrainConfig
 from ledpretext.configio import field_docs, from_dict, to_dict
 from ledpretext.errors import ConfigError, LedpretextError
 from ledpretext.evaluate import EvalConfig
 from ledpretext.evaluate import preflight as eval_preflight
 from ledpretext.model import MODELS, ModelConfig
-from ledpretext.train import TrainConfig
+from ledpretext.recipes import first_stage, recipe_names
 from ledpretext.train import preflight as train_preflight
 
 # Fields the launcher sets itself, per dataclass.
@@ -37,9 +38,16 @@ HIDDEN: dict[type, frozenset[str]] = {
 }
 # Free-text fields that only take a few values.
 CHOICES: dict[str, tuple[str, ...]] = {
+    "recipe": recipe_names(),
     "model.builder": tuple(MODELS),
     "device": ("auto", "cpu", "cuda"),
 }
+# The Train form's fields shown unfolded: what a run is of (recordings, recipe) and where it
+# runs; every other field keeps the recipe's value unless opened.
+BASIC_TRAIN_FIELDS = frozenset({
+    "recipe", "data.recordings", "data.train_recordings", "data.val_recordings",
+    "data.test_recordings", "data.exclude", "seed", "init_from", "device", "threads",
+})  # fmt: skip
 RECORDING_LISTS = (
     "data.recordings",
     "data.train_recordings",
@@ -69,6 +77,7 @@ class FormField:
     choices: tuple[Any, ...] | None = None
     nullable: bool = False  # empty means None
     count: int | None = None  # "numbers": how many
+    advanced: bool = False  # folded away in the form
 
 
 def default_dict(cls: type) -> dict[str, Any]:
@@ -85,9 +94,13 @@ def default_dict(cls: type) -> dict[str, Any]:
 
 
 def form_fields(
-    cls: type, defaults: dict[str, Any] | None = None, prefix: str = ""
+    cls: type,
+    defaults: dict[str, Any] | None = None,
+    prefix: str = "",
+    basic: frozenset[str] | None = None,
 ) -> list[FormField]:
-    """The form of config dataclass `cls`: one field per leaf, nested dataclasses flattened."""
+    """The form of config dataclass `cls`: one field per leaf, nested dataclasses flattened;
+    with `basic` given, every other field is `advanced`."""
     defaults = default_dict(cls) if defaults is None else defaults
     hints = typing.get_type_hints(cls)
     docs = field_docs(cls)
@@ -98,7 +111,8 @@ def form_fields(
         path = f"{prefix}{f.name}"
         tp = hints[f.name]
         if dataclasses.is_dataclass(tp):
-            out += form_fields(tp, defaults.get(f.name) or default_dict(tp), f"{path}.")  # type: ignore[arg-type]
+            nested = defaults.get(f.name) or default_dict(tp)  # type: ignore[arg-type]
+            out += form_fields(tp, nested, f"{path}.", basic)  # type: ignore[arg-type]
             continue
         kind, choices, nullable, count = _widget(path, tp)
         out.append(
@@ -112,6 +126,7 @@ def form_fields(
                 choices=choices,
                 nullable=nullable,
                 count=count,
+                advanced=basic is not None and path not in basic,
             )
         )
     return out
@@ -134,6 +149,8 @@ def _widget(path: str, tp: Any) -> tuple[str, tuple[Any, ...] | None, bool, int 
     if origin is tuple:
         if len(args) == 2 and args[1] is Ellipsis and args[0] is Path:
             return "recordings", None, nullable, None
+        if len(args) == 2 and args[1] is Ellipsis and args[0] is str:
+            return "strings", None, nullable, None
         if args and all(a is float for a in args):
             return "numbers", None, nullable, len(args)
     if tp is Path:
@@ -150,8 +167,11 @@ def _widget(path: str, tp: Any) -> tuple[str, tuple[Any, ...] | None, bool, int 
 
 
 @functools.cache
-def train_form() -> list[FormField]:
-    return form_fields(TrainConfig)
+def train_form(recipe: str = "cpu") -> list[FormField]:
+    """The Train form with `recipe`'s first stage as its defaults, the recipe first."""
+    defaults = to_dict(first_stage(recipe, TrainConfig()))
+    fields = form_fields(TrainConfig, defaults, basic=BASIC_TRAIN_FIELDS)
+    return sorted(fields, key=lambda f: f.path != "recipe")
 
 
 @functools.cache
@@ -239,7 +259,10 @@ class Launcher:
         if not isinstance(given, dict):
             raise ConfigError("expected an object of config fields", field="config")
         refuse_hidden(TrainConfig, given)
-        data = merge(to_dict(TrainConfig()), given)
+        recipe = given.get("recipe", "cpu")
+        if not isinstance(recipe, str):
+            raise ConfigError(f"expected a recipe name, got {recipe!r}", field="recipe")
+        data = merge(to_dict(first_stage(recipe, TrainConfig())), given)
         for path in RECORDING_LISTS:
             self.recordings(data, path)
         present, exclude = lookup(data, "data.exclude")

@@ -127,6 +127,8 @@ def maps(services: ServicesDep, recording: str, row: int, checkpoint: str) -> Ma
             v=float(m.uv[1] * info.height / in_h),
             psi_deg=math.degrees(m.psi),
             led_prob={k: float(m.led_prob[i]) for i, k in enumerate(names)},
+            presence=m.presence,
+            in_view=m.in_view,
         ),
         cached=cached,
     )

@@ -28,6 +28,8 @@ from app.schemas import (
     ResumeRequest,
 )
 from app.state import Services
+from ledpretext.errors import ConfigError
+from ledpretext.recipes import recipe_names
 
 router = APIRouter(tags=["jobs"])
 JOB_ID = re.compile(r"[0-9a-f]{12}")
@@ -72,10 +74,14 @@ def _schema(kind: JobKind, fields: list[FormField], config: str) -> FormSchema:
     )
 
 
-@router.get("/jobs/forms/train", response_model=FormSchema)
-def train_form_schema() -> FormSchema:
-    """The Train form: every TrainConfig field but the launcher's own, with defaults and help."""
-    return _schema("train", train_form(), "ledpretext.train.TrainConfig")
+@router.get("/jobs/forms/train", response_model=FormSchema, responses=REFUSALS)
+def train_form_schema(recipe: str = "cpu") -> FormSchema:
+    """The Train form: every TrainConfig field but the launcher's own, with help, and as
+    defaults the first stage of `recipe` (later stages change some fields; `stage` edits them)."""
+    if recipe not in recipe_names():
+        raise ConfigError(f"unknown recipe {recipe!r} (known: {', '.join(recipe_names())})",
+                          field="recipe")  # fmt: skip
+    return _schema("train", train_form(recipe), "ledpretext.config.TrainConfig")
 
 
 @router.get("/jobs/forms/eval", response_model=FormSchema)

@@ -115,7 +115,7 @@ def render_view(
     ):
         _marker(img, truth.u * scale, truth.v * scale, truth.psi, GT_BGR, ui, cross=True)
     pred_uv = None
-    if maps is not None and "pred" in layers:
+    if maps is not None and "pred" in layers and maps.in_view:  # no peer seen: no marker
         sx = width / maps.input_size[0]
         sy = height / maps.input_size[1]
         pred_uv = (maps.uv[0] * sx, maps.uv[1] * sy)
@@ -255,7 +255,8 @@ def _panel(
     col = int(46 * ui)
     label_w = int(40 * ui)
     line = int(20 * ui)
-    rows = (truth is not None) + (maps is not None) + (truth is not None and maps is not None)
+    rows = (truth is not None) + (maps is not None)
+    rows += maps is not None and (truth is not None or pred_uv is None)
     if rows == 0:
         return
     x0, y0 = int(6 * ui), int(6 * ui)
@@ -296,7 +297,11 @@ def _panel(
                 cv2.rectangle(img, (bx, by), (bx + fill, by + bar_h), LED_ON_BGR, -1)
             _text(img, f"{prob:.2f}"[1:] if prob < 1 else "1.0", bx + bar_w + int(2 * ui), y,
                   0.3 * ui, TEXT_BGR)  # fmt: skip
-    if truth is not None and maps is not None and pred_uv is not None:
+    if maps is not None and pred_uv is None:
+        y += line
+        _text(img, f"no peer seen (presence {maps.presence:.2f})", x0 + int(4 * ui), y,
+              0.36 * ui, TEXT_BGR)  # fmt: skip
+    elif truth is not None and maps is not None and pred_uv is not None:
         y += line
         if truth.visible and np.isfinite([truth.u, truth.v]).all():
             e_uv = math.hypot(pred_uv[0] - truth.u, pred_uv[1] - truth.v)

@@ -262,7 +262,7 @@ function showEpoch() {
   const m = step.metrics;
   evo.label.textContent = `epoch ${step.epoch} (${Number(evo.slider.value) + 1} of ${evo.steps.length})`;
   evo.metrics.innerHTML = "";
-  for (const [k, label] of [["train_loss", "train loss"], ["val_loss", "val loss"], ["val_E_uv_px640", "val E_uv [px]"], ["val_E_psi_deg", "val E_psi [deg]"]]) {
+  for (const [k, label] of [["train_loss", "train loss"], ["val_loss", "val loss"], ["val_loss_calibrated", "val loss, calibrated"], ["val_E_uv_px640", "val E_uv [px]"], ["val_E_psi_deg", "val E_psi [deg]"]]) {
     if (!(k in m)) continue;
     evo.metrics.insertAdjacentHTML("beforeend", `<dt>${label}</dt><dd>${fmt(m[k], k.endsWith("loss") ? 4 : 1)}</dd>`);
   }

@@ -56,6 +56,8 @@ function inputFor(field, options, id) {
       }
       return list;
     }
+    case "strings":
+      return el("input", { type: "text", id, value: (value || []).join(", "), placeholder: "none" });
     case "numbers":
       // Exact values: a rounded default sent back would be a different config.
       return el("input", { type: "text", id, value: value == null ? "" : value.map(String).join(", "), placeholder: field.nullable ? "none" : `${field.count} numbers` });
@@ -75,26 +77,39 @@ export function fillExclusions(select, lists, chosen = select.value) {
   select.value = chosen ?? "";
 }
 
-// Build the sections and fields of `schema` into `container`; returns a handle to read and mark it.
+function fieldFor(field, options, prefix) {
+  const id = prefix + field.path.replaceAll(".", "-");
+  const wide = ["recordings", "checkpoint", "exclusions"].includes(field.kind);
+  const wrap = el("div", { class: `field${wide ? " wide" : ""}${field.kind === "bool" ? " bool" : ""}`, dataset: { field: field.path, kind: field.kind } });
+  wrap.append(
+    el("label", { for: id }, el("b", { text: labelOf(field) }), " ", el("code", { text: field.path })),
+    inputFor(field, options, id),
+  );
+  if (field.help) wrap.append(el("small", { class: "help", text: field.help }));
+  wrap.append(el("div", { class: "field-error", role: "alert" }));
+  return wrap;
+}
+
+// Build the sections and fields of `schema` into `container`; returns a handle to read and mark
+// it. Fields marked advanced keep the recipe's values folded away, one fold per section.
 export function buildForm(container, schema, options = {}) {
   container.innerHTML = "";
   const prefix = `${schema.kind}-f-`;
   for (const section of schema.sections) {
     const box = el("fieldset", { class: "form-section", dataset: { section: section.name } }, el("legend", { text: section.title }));
-    const grid = el("div", { class: "field-grid" });
-    for (const field of section.fields) {
-      const id = prefix + field.path.replaceAll(".", "-");
-      const wide = ["recordings", "checkpoint", "exclusions"].includes(field.kind);
-      const wrap = el("div", { class: `field${wide ? " wide" : ""}${field.kind === "bool" ? " bool" : ""}`, dataset: { field: field.path, kind: field.kind } });
-      wrap.append(
-        el("label", { for: id }, el("b", { text: labelOf(field) }), " ", el("code", { text: field.path })),
-        inputFor(field, options, id),
-      );
-      if (field.help) wrap.append(el("small", { class: "help", text: field.help }));
-      wrap.append(el("div", { class: "field-error", role: "alert" }));
-      grid.append(wrap);
+    const basic = section.fields.filter((f) => !f.advanced);
+    const advanced = section.fields.filter((f) => f.advanced);
+    if (basic.length) {
+      const grid = el("div", { class: "field-grid" });
+      for (const field of basic) grid.append(fieldFor(field, options, prefix));
+      box.append(grid);
     }
-    box.append(grid);
+    if (advanced.length) {
+      const grid = el("div", { class: "field-grid" });
+      for (const field of advanced) grid.append(fieldFor(field, options, prefix));
+      const summary = el("summary", { text: `${advanced.length} more: the recipe's ${section.title.toLowerCase()} settings` });
+      box.append(el("details", { class: "advanced", dataset: { section: section.name } }, summary, grid));
+    }
     container.append(box);
   }
   return { schema, container };
@@ -120,6 +135,8 @@ function readValue(wrap, field) {
       const parts = text.split(/[\s,]+/).filter(Boolean).map(Number);
       return parts.every(Number.isFinite) ? parts : text;
     }
+    case "strings":
+      return input.value.split(/[\s,]+/).filter(Boolean);
     case "choice":
     case "checkpoint":
     case "exclusions":
@@ -150,7 +167,8 @@ export function setValue(handle, path, value) {
   const input = wrap.querySelector("input, select");
   if (wrap.dataset.kind === "recordings") {
     wrap.querySelectorAll("input[type=checkbox]").forEach((box) => (box.checked = (value || []).includes(box.value)));
-  } else if (wrap.dataset.kind === "bool") input.checked = Boolean(value);
+  } else if (wrap.dataset.kind === "strings") input.value = (value || []).join(", ");
+  else if (wrap.dataset.kind === "bool") input.checked = Boolean(value);
   else input.value = value ?? "";
 }
 

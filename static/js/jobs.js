@@ -230,16 +230,22 @@ function drawCurves() {
   if (!live.job || live.job.kind !== "train") return;
   const steps = live.steps.map((r) => [r.epoch - 1 + (r.steps ? r.step / r.steps : 1), r.loss]);
   const epochs = live.epochs;
-  const total = live.job.config?.optim?.epochs || 1;
+  // Epochs over all of a recipe's stages (progress.json counts them), else the config's own.
+  const total = live.job.progress?.epochs || live.job.config?.optim?.epochs || 1;
+  const calibrated = epochs.some((r) => r.val_loss_calibrated != null);
   lineChart(document.getElementById("curve-loss"), [
     { name: "step loss", colour: "#4e7fb0", points: steps, width: 1 },
     { name: "train", colour: "#5aa9ff", points: epochs.map((r) => [r.epoch, r.train_loss]), dots: true },
     { name: "validation", colour: "#f0954e", points: epochs.map((r) => [r.epoch, r.val_loss]), dots: true },
+    ...(calibrated ? [{ name: "validation, calibrated", colour: "#5adc5a", points: epochs.map((r) => [r.epoch, r.val_loss_calibrated]), dots: true }] : []),
   ], { xLabel: "epoch", xMax: total });
   lineChart(document.getElementById("curve-metrics"), [
     { name: "E_uv [px]", colour: "#4ea3f0", points: epochs.map((r) => [r.epoch, r.val_E_uv_px640]), dots: true },
     { name: "E_psi [deg]", colour: "#f0954e", points: epochs.map((r) => [r.epoch, r.val_E_psi_deg]), dots: true, axis: "right" },
-  ], { xLabel: "epoch", xMax: total, empty: "metrics come once an epoch ends" });
+  ], {
+    xLabel: "epoch", xMax: total,
+    empty: calibrated ? "a Pretext run sees no pose label: evaluate its checkpoint for E_uv and E_psi" : "metrics come once an epoch ends",
+  });
 }
 
 // --- actions ---

@@ -89,7 +89,8 @@ async function loadTimeline(targetRow = null) {
     timeline = await getJSON("timeline", { ...params, checkpoint: undefined });
   }
   state.peer = timeline.peer;
-  let pos = 0;
+  // Without a row to show, open on the first frame with the peer in view.
+  let pos = Math.max(0, timeline.visible.indexOf(true));
   if (targetRow !== null) {
     const found = timeline.rows.indexOf(Number(targetRow));
     pos = found >= 0 ? found : nearest(timeline.rows, Number(targetRow));

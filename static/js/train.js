@@ -76,9 +76,9 @@ async function refreshExclusions() {
   if (select) fillExclusions(select, await exclusionLists());
 }
 
-async function setup(kind, elementId) {
-  const form = document.getElementById(elementId);
-  const [schema, exclusions] = await Promise.all([getJSON(`jobs/forms/${kind}`), exclusionLists()]);
+async function build(kind, form, params = {}) {
+  const [schema, exclusions] = await Promise.all([getJSON(`jobs/forms/${kind}`, params), exclusionLists()]);
+  const kept = forms[kind] ? readForm(forms[kind].handle) : null;
   const handle = buildForm(form.querySelector('[data-role="fields"]'), schema, {
     recordings: state.recordings,
     checkpoints: state.checkpoints,
@@ -87,6 +87,27 @@ async function setup(kind, elementId) {
   form.querySelector('[data-role="config-name"]').textContent = schema.config;
   form.querySelector('[data-role="name-help"]').textContent = schema.name_help;
   forms[kind] = { form, handle, schema };
+  if (kept) {
+    // Another recipe: its defaults replace the folded fields, what the run is of stays.
+    for (const section of schema.sections) {
+      for (const field of section.fields) {
+        if (field.advanced || field.path === "recipe") continue;
+        let value = kept;
+        for (const part of field.path.split(".")) value = value?.[part];
+        if (value !== undefined) setValue(handle, field.path, value);
+      }
+    }
+  }
+  const recipe = form.querySelector('.field[data-field="recipe"] select');
+  if (recipe) form.dataset.recipe = recipe.value; // the recipe whose defaults the form shows
+  recipe?.addEventListener("change", () => {
+    build(kind, form, { recipe: recipe.value }).catch((err) => status(form, `refused: ${err.message}`, "error"));
+  });
+}
+
+async function setup(kind, elementId) {
+  const form = document.getElementById(elementId);
+  await build(kind, form);
   form.addEventListener("submit", (event) => {
     event.preventDefault();
     submit(kind, true);
