@@ -497,3 +497,27 @@ def test_random_damage(tmp_path: Path, data):
                         rec.image(row)
                 with contextlib.suppress(RecordingError):  # poses decode lazily
                     rec.poses(rec.index["camera"].iloc[0])
+
+
+def test_the_cli_prints_a_scan_warning_as_one_line(tmp_path: Path, capsys) -> None:
+    from ledpretext.cli import main
+
+    robots = [robomaster_s1("A"), robomaster_s1("B")]
+    path = tmp_path / "t.mcap"
+    writer = RecordingWriter(path, robots, {"A": RECORDING_CAMERA}, chunk_size=2048)
+    for k in range(10):
+        for rid in "AB":
+            writer.write_pose(rid, RECORDING_T0 + k * 1000, (k * 0.01, 0, 0), (0, 0, 0, 1))
+        writer.write_image(
+            "A", RECORDING_T0 + k * 1000 + 1, recording_jpeg(np.random.default_rng(k))
+        )
+    writer._mcap.flush()
+    writer._file.flush()
+    crashed = tmp_path / "crashed.mcap"
+    crashed.write_bytes(path.read_bytes())
+    writer.close()
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        assert main(["info", str(crashed)]) == 0
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith(f"warning: {crashed}: read by scanning: ")
