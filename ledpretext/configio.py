@@ -33,6 +33,17 @@ def to_dict(obj: Any) -> Any:
     return obj
 
 
+def flatten(data: Any, prefix: str = "") -> dict[str, Any]:
+    """A nested `to_dict` value as {"optim.epochs": 12, ...}: one dotted path per leaf."""
+    out: dict[str, Any] = {}
+    for key, value in data.items():
+        if isinstance(value, dict):
+            out |= flatten(value, f"{prefix}{key}.")
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
 def from_dict(cls: type[T], data: Any, prefix: str = "") -> T:
     """Build `cls` from `to_dict` output; unknown keys and bad types raise ConfigError naming the field."""
     if not isinstance(data, dict):

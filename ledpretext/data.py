@@ -7,6 +7,7 @@ borders another split are dropped (consecutive frames at 3 FPS are near-duplicat
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -413,46 +414,42 @@ def load_frames(
 def frameset_from_table(
     images: np.ndarray, table: pd.DataFrame, layout: RobotDescription
 ) -> FrameSet:
-    """Labels scaled to the decoded image size; the index holds them at the camera's size."""
+    """Labels scaled to the decoded image size; the index holds them at the camera's size. A
+    table without pose columns (`split_rows(pose=False)`) gives a FrameSet without pose fields."""
     n = len(table)
     names = layout.led_names
-    if n and "u" not in table.columns:  # loaded without pose labels
-        leds = np.stack([table[f"led_{k}"].to_numpy() for k in names], 1).astype(np.float32)
-        return FrameSet(
-            images=torch.from_numpy(images).permute(0, 3, 1, 2).contiguous(),
-            leds=torch.from_numpy(np.clip(leds, 0, 1)),
-            led_mask=torch.from_numpy(leds >= 0),
-            u=None,
-            v=None,
-            psi=None,
-            visible=None,
-            facing=None,
-            table=table,
-        )
+    leds = np.zeros((0, len(names)), np.float32)
     if n:
         leds = np.stack([table[f"led_{k}"].to_numpy() for k in names], 1).astype(np.float32)
-        facing = np.stack([table[f"facing_{k}"].to_numpy() for k in names], 1).astype(bool)
-        scale_x = images.shape[2] / table["image_width"].to_numpy()
-        scale_y = images.shape[1] / table["image_height"].to_numpy()
-        u = table["u"].to_numpy() * scale_x
-        v = table["v"].to_numpy() * scale_y
-        psi = table["psi"].to_numpy()
-        visible = table["visible"].to_numpy().astype(bool)
-    else:
-        leds = np.zeros((0, len(names)), np.float32)
-        facing = np.zeros((0, len(names)), bool)
-        u = v = psi = np.zeros(0)
-        visible = np.zeros(0, bool)
-    return FrameSet(
+    frames = FrameSet(
         images=torch.from_numpy(images).permute(0, 3, 1, 2).contiguous(),
         leds=torch.from_numpy(np.clip(leds, 0, 1)),
         led_mask=torch.from_numpy(leds >= 0),
+        u=None,
+        v=None,
+        psi=None,
+        visible=None,
+        facing=None,
+        table=table,
+    )
+    if "u" not in table.columns:
+        return frames
+    facing = np.zeros((0, len(names)), bool)
+    u = v = psi = np.zeros(0)
+    visible = np.zeros(0, bool)
+    if n:
+        facing = np.stack([table[f"facing_{k}"].to_numpy() for k in names], 1).astype(bool)
+        u = table["u"].to_numpy() * images.shape[2] / table["image_width"].to_numpy()
+        v = table["v"].to_numpy() * images.shape[1] / table["image_height"].to_numpy()
+        psi = table["psi"].to_numpy()
+        visible = table["visible"].to_numpy().astype(bool)
+    return dataclasses.replace(
+        frames,
         u=torch.from_numpy(u.astype(np.float32)),
         v=torch.from_numpy(v.astype(np.float32)),
         psi=torch.from_numpy(psi.astype(np.float32)),
         visible=torch.from_numpy(visible),
         facing=torch.from_numpy(facing),
-        table=table,
     )
 
 

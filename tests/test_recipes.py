@@ -7,7 +7,7 @@ import dataclasses
 import pytest
 
 from ledpretext.config import TrainConfig
-from ledpretext.configio import to_dict
+from ledpretext.configio import flatten, to_dict
 from ledpretext.errors import ConfigError
 from ledpretext.recipes import (
     RECIPES,
@@ -18,22 +18,12 @@ from ledpretext.recipes import (
 )
 
 
-def _flatten(data: dict, prefix: str = "") -> dict:
-    out = {}
-    for key, value in data.items():
-        if isinstance(value, dict):
-            out |= _flatten(value, f"{prefix}{key}.")
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
-
-
 def test_the_defaults_are_the_cpu_recipes_first_stage_field_by_field() -> None:
-    defaults = _flatten(to_dict(TrainConfig()))
+    defaults = flatten(to_dict(TrainConfig()))
     assert defaults["recipe"] == "cpu"
     for path, choice in RECIPES["cpu"].stages[0].changes.items():
         assert defaults[path] == to_dict(choice.value), path
-    assert _flatten(to_dict(first_stage("cpu", TrainConfig()))) == defaults
+    assert flatten(to_dict(first_stage("cpu", TrainConfig()))) == defaults
 
 
 def test_every_choice_says_why_and_names_a_real_field() -> None:

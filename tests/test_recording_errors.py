@@ -204,11 +204,13 @@ def test_summary_garbage_falls_back_to_a_scan(written_recording: WrittenRecordin
 # --- unfinished files: read by scanning, with a warning ---
 
 
-def test_unfinished_file_without_footer_is_scanned(tmp_path: Path):
+def unfinished_copy(tmp_path: Path, frames: int = 30) -> Path:
+    """A recording whose writer stopped before the summary and footer, as a recorder killed
+    mid-run leaves it (chunks on disk, no end)."""
     robots = [robomaster_s1("A"), robomaster_s1("B")]
-    path = tmp_path / "crashed.mcap"
+    path = tmp_path / "whole.mcap"
     writer = RecordingWriter(path, robots, {"A": RECORDING_CAMERA}, chunk_size=2048)
-    for k in range(30):
+    for k in range(frames):
         for rid in "AB":
             writer.write_pose(rid, RECORDING_T0 + k * 1000, (k * 0.01, 0, 0), (0, 0, 0, 1))
         writer.write_image(
@@ -216,12 +218,16 @@ def test_unfinished_file_without_footer_is_scanned(tmp_path: Path):
             RECORDING_T0 + k * 1000 + 1,
             recording_jpeg(np.random.default_rng(k)),
         )
-    writer._mcap.flush()  # chunks on disk, no summary or footer: as a recorder killed mid-run
+    writer._mcap.flush()
     writer._file.flush()
-    data = path.read_bytes()
-    crashed = tmp_path / "copy.mcap"
-    crashed.write_bytes(data)
+    crashed = tmp_path / "crashed.mcap"
+    crashed.write_bytes(path.read_bytes())
     writer.close()
+    return crashed
+
+
+def test_unfinished_file_without_footer_is_scanned(tmp_path: Path):
+    crashed = unfinished_copy(tmp_path)
     with (
         pytest.warns(UserWarning, match=f"{crashed}.*(footer|magic)"),
         Recording.open(crashed) as rec,
@@ -502,20 +508,7 @@ def test_random_damage(tmp_path: Path, data):
 def test_the_cli_prints_a_scan_warning_as_one_line(tmp_path: Path, capsys) -> None:
     from ledpretext.cli import main
 
-    robots = [robomaster_s1("A"), robomaster_s1("B")]
-    path = tmp_path / "t.mcap"
-    writer = RecordingWriter(path, robots, {"A": RECORDING_CAMERA}, chunk_size=2048)
-    for k in range(10):
-        for rid in "AB":
-            writer.write_pose(rid, RECORDING_T0 + k * 1000, (k * 0.01, 0, 0), (0, 0, 0, 1))
-        writer.write_image(
-            "A", RECORDING_T0 + k * 1000 + 1, recording_jpeg(np.random.default_rng(k))
-        )
-    writer._mcap.flush()
-    writer._file.flush()
-    crashed = tmp_path / "crashed.mcap"
-    crashed.write_bytes(path.read_bytes())
-    writer.close()
+    crashed = unfinished_copy(tmp_path, frames=10)
     with warnings.catch_warnings():
         warnings.simplefilter("always")
         assert main(["info", str(crashed)]) == 0

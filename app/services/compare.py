@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 
 from app.services.inference import FrameMaps
+from ledpretext.configio import flatten
 
 # Training-config fields that replicas may differ in (and that say nothing about the model).
 REPLICA_FIELDS = frozenset({"seed", "run_dir", "resume", "progress", "threads", "device"})
@@ -35,16 +36,6 @@ class EvalItem:
     checkpoint: str  # file name stem: best, last, epoch_003
     split: str
     recordings: tuple[str, ...]  # file names
-
-
-def flatten(data: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for key, value in data.items():
-        if isinstance(value, Mapping):
-            out |= flatten(value, f"{prefix}{key}.")
-        else:
-            out[f"{prefix}{key}"] = value
-    return out
 
 
 def model_fields(item: EvalItem) -> dict[str, Any]:
