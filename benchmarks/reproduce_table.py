@@ -144,12 +144,12 @@ def run_config(recipe: str, data: DataConfig, run_dir: Path, seed: int, threads:
     return config
 
 
-def reusable(config: TrainConfig) -> bool:
-    """A finished run of this very config: the benchmark reuses it."""
-    run_dir = Path(config.run_dir)
-    if not (run_dir / "done").exists() or not (run_dir / "config.json").exists():
+def same_config(config: TrainConfig) -> bool:
+    """The run folder holds a run (finished or not) of this very config."""
+    saved_file = Path(config.run_dir) / "config.json"
+    if not saved_file.exists():
         return False
-    saved = json.loads((run_dir / "config.json").read_text())
+    saved = json.loads(saved_file.read_text())
     new = json.loads(json.dumps(to_dict(config)))
     ignore = ("threads", "progress", "device", "resume")
     return {k: v for k, v in saved.items() if k not in ignore} == {
@@ -157,12 +157,28 @@ def reusable(config: TrainConfig) -> bool:
     }
 
 
+def reusable(config: TrainConfig) -> bool:
+    """A finished run of this very config: the benchmark reuses it."""
+    return (Path(config.run_dir) / "done").exists() and same_config(config)
+
+
+def resumable(config: TrainConfig) -> bool:
+    """An interrupted run of this very config: the benchmark continues it where it stopped."""
+    run_dir = Path(config.run_dir)
+    return (run_dir / "stages.json").exists() and (run_dir / "last.safetensors").exists() \
+        and same_config(config)
+
+
 def train_and_evaluate(config: TrainConfig) -> dict:
     """One replica (in its own process, one thread): its recipe's stages, then the test split
     read plainly and with the test-time flip."""
     run_dir = Path(config.run_dir)
     t0 = time.perf_counter()
-    if not reusable(config):
+    if resumable(config) and not reusable(config):
+        print(f"resuming the interrupted run {run_dir}", flush=True)
+        train(dataclasses.replace(config, resume=True))
+        (run_dir / "done").write_text("best.safetensors\n")
+    elif not reusable(config):
         shutil.rmtree(run_dir, ignore_errors=True)  # another config's checkpoints and metrics
         train(config)
         (run_dir / "done").write_text("best.safetensors\n")

@@ -57,3 +57,21 @@ def test_room_seeds_parse_and_name_their_folder(bench) -> None:
         bench.Rooms.parse("611,612")
     args = bench.build_parser().parse_args(["--first-attempts", "4", "--room-sets", "1,2:3:4"])
     assert args.first_attempts == 4 and args.room_sets == ["1,2:3:4"]
+
+
+def test_an_interrupted_replica_is_resumed_and_another_config_is_not(bench, tmp_path: Path) -> None:
+    import json
+
+    data = DataConfig(train_recordings=(Path("a.mcap"),), val_recordings=(Path("b.mcap"),))
+    config = bench.run_config("cpu", data, tmp_path / "r0", 0, 1, None)
+    run_dir = tmp_path / "r0"
+    run_dir.mkdir()
+    (run_dir / "config.json").write_text(json.dumps(to_dict(config)))
+    assert not bench.resumable(config)  # no stage record, no weights: nothing to continue
+    (run_dir / "stages.json").write_text("{}")
+    (run_dir / "last.safetensors").write_bytes(b"")
+    assert bench.resumable(config) and not bench.reusable(config)
+    (run_dir / "done").write_text("best.safetensors\n")
+    assert bench.reusable(config)
+    other = bench.run_config("cpu", data, run_dir, 1, 1, None)  # another replica seed
+    assert not bench.resumable(other) and not bench.reusable(other)
