@@ -193,14 +193,14 @@ def train_and_evaluate(config: TrainConfig) -> dict:
 
 
 def first_attempt(config: TrainConfig) -> dict:
-    """The first epochs of a Pretext run with no restart: its validation pretext loss per epoch
-    against chance (ln 2 / n), as the restart test reads it."""
+    """A Pretext run up to its restart check, with no restart: its validation pretext loss per
+    epoch against chance (ln 2 / n), as the restart test reads it."""
     run_dir = Path(config.run_dir)
     judged = max(1, math.ceil(config.optim.restart_steps / _steps_per_epoch(config)))
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, restarts=0))
     if not (run_dir / "first_attempt.json").exists():
         shutil.rmtree(run_dir, ignore_errors=True)
-        train(config, stop_after=judged + 1)
+        train(config, stop_after=judged)
         rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
         chance = math.log(2) / 4
         result = {
