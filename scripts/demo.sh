@@ -1,6 +1,7 @@
 #!/usr/bin/env bash
 # The README's run command: set up (idempotent), then the dashboard on the synthetic demo data.
-# The first run generates data/demo.mcap and trains a small demo checkpoint under runs/demo.
+# The first run generates data/demo.mcap (a room the shipped model never saw) and evaluates the
+# shipped model on it (runs/demo); later runs reuse both.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh

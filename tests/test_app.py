@@ -557,42 +557,51 @@ def test_cli_render_video_and_serve_settings(
 def test_demo_is_made_once_then_reused(
     site: Site, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
+    import shutil
+
     from ledpretext import demo
-    from ledpretext.data import DataConfig, SplitConfig
     from ledpretext.synth import SynthConfig
 
-    tiny = demo.demo_train_config
-
-    def quick(recording, run_dir, progress=True):
-        config = tiny(recording, run_dir, progress=False)
-        config.optim.epochs = 1
-        config.optim.batch_size = 16
-        config.data = DataConfig(recordings=(recording,),
-                                 split=SplitConfig(block_s=10, val_share=0.2, test_share=0.2, guard_s=1))  # fmt: skip
-        return config
-
-    monkeypatch.setattr(demo, "demo_train_config", quick)
+    # The site's tiny checkpoint stands in for the shipped model (tests/test_browser_demo.py
+    # measures the real one on the real demo room).
+    shipped = tmp_path / "shipped.safetensors"
+    shutil.copyfile(site.runs / site.checkpoint, shipped)
+    monkeypatch.setattr(demo, "DEMO_MODEL", shipped)
     monkeypatch.setattr(
         demo, "demo_synth_config", lambda: SynthConfig(minutes=0.5, seed=4, width=160, height=90)
     )
     data, runs = tmp_path / "data", tmp_path / "runs"
     made = demo.ensure_demo(data, runs, progress=False)
     assert made.recording == data / "demo.mcap" and made.checkpoint.is_file()
-    assert (made.evaluation / "per_sample.parquet").is_file()
-    stamps = [
-        p.stat().st_mtime_ns
-        for p in (made.recording, made.checkpoint, made.evaluation / "per_sample.parquet")
-    ]
-    monkeypatch.setattr("ledpretext.train.train", lambda *a, **k: pytest.fail("trained again"))
+    assert made.checkpoint.read_bytes() == shipped.read_bytes()
+    assert (made.evaluation / "per_sample.parquet").is_file() and made.summary["n_visible"] > 0
+    files = (made.recording, made.checkpoint, made.evaluation / "per_sample.parquet")
+    stamps = [p.stat().st_mtime_ns for p in files]
     monkeypatch.setattr("ledpretext.synth.generate", lambda *a, **k: pytest.fail("generated again"))
+    monkeypatch.setattr(
+        "ledpretext.evaluate.evaluate", lambda *a, **k: pytest.fail("evaluated again")
+    )
     again = demo.ensure_demo(data, runs, progress=False)
     assert again == made
-    assert stamps == [
-        p.stat().st_mtime_ns
-        for p in (made.recording, made.checkpoint, made.evaluation / "per_sample.parquet")
-    ]
+    assert stamps == [p.stat().st_mtime_ns for p in files]
     with TestClient(
         create_app(Settings(data_dir=data, runs_dir=runs, viser_port=None)), base_url=LOCAL
     ) as c:
         assert [r["id"] for r in c.get("/api/recordings").json()] == ["demo.mcap"]
         assert c.get("/api/evals").json()[0]["checkpoint"] == "demo/best.safetensors"
+
+
+def test_demo_without_the_shipped_model_says_so(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ledpretext import demo
+    from ledpretext.errors import CheckpointError
+    from ledpretext.synth import SynthConfig
+
+    monkeypatch.setattr(demo, "DEMO_MODEL", tmp_path / "missing.safetensors")
+    monkeypatch.setattr(
+        demo, "demo_synth_config", lambda: SynthConfig(minutes=0.1, seed=4, width=160, height=90)
+    )
+    with pytest.raises(CheckpointError, match="shipped demo model is missing"):
+        demo.ensure_demo(tmp_path / "data", tmp_path / "runs", progress=False)
+    assert not (tmp_path / "data" / "demo.mcap").exists()  # it says so before any work
