@@ -9,7 +9,7 @@ Reads each run's `eval/test/per_sample.parquet` (written by `ledpretext eval` an
 benchmark; `--eval test_flip` reads the test-time flip's). A constant offset at every distance is
 a bias of where the model puts P (a part of the robot, or a cell beside it), not noise; one that
 changes with the heading is P tracking a different part of the robot from each side.
-docs/results.md discusses what the runs showed.
+docs/notebook/2026-12-method-measurements.md discusses what the runs showed.
 """
 
 from __future__ import annotations

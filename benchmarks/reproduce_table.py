@@ -165,8 +165,11 @@ def reusable(config: TrainConfig) -> bool:
 def resumable(config: TrainConfig) -> bool:
     """An interrupted run of this very config: the benchmark continues it where it stopped."""
     run_dir = Path(config.run_dir)
-    return (run_dir / "stages.json").exists() and (run_dir / "last.safetensors").exists() \
+    return (
+        (run_dir / "stages.json").exists()
+        and (run_dir / "last.safetensors").exists()
         and same_config(config)
+    )
 
 
 def train_and_evaluate(config: TrainConfig) -> dict:

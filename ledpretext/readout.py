@@ -46,7 +46,7 @@ def position(p_logit: Tensor, stride: Stride, refine: bool = False) -> Tensor:
     The argmax is taken on the logits, not on P = sigmoid(logit): float32's sigmoid rounds every
     logit above about 17 to exactly 1.0, and with the recipe's gain of 4 most frames of a trained
     Pretext model had several cells at 1.0, among which argmax took the first in row-major order
-    (the top-left one; docs/results.md). The default returns the argmax cell's centre, as the
+    (the top-left one; docs/notebook/2026-12-method-measurements.md). The default returns the argmax cell's centre, as the
     paper. `refine=True` replaces it with the mean of the cell centres in the 3x3 neighbourhood
     of the argmax (clipped at the border), weighted by P_n restricted to it (the softmax of those
     logits): a sub-cell estimate that stays local, so a second blob elsewhere cannot pull it.

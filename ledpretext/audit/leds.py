@@ -356,7 +356,7 @@ class LedEvidence:
     max_angle_deg: float = 90.0
     # The model's P argmax within this many of the peer's radii (at the row's depth) of mocap's
     # projection of it: the model looks at this peer, not at something else that fires P. P sits
-    # on a facing LED, up to one radius from the reference point (docs/results.md).
+    # on a facing LED, up to one radius from the reference point (docs/notebook/2026-12-method-measurements.md).
     max_offset_radii: float = 2.0
     min_null_rows: int = 50  # fewer out-of-view rows: no presence gate (a note says so)
 
