@@ -49,7 +49,7 @@ from ledpretext.evaluate import (
 from ledpretext.metrics import led_auc
 from ledpretext.recipes import first_stage
 from ledpretext.recording import Recording
-from ledpretext.synth import SynthConfig, generate
+from ledpretext.synth import SynthConfig, generate, truth_path
 from ledpretext.train import train
 
 # Recording lengths [min] and recipes per setting. --quick shortens the recipes' epochs (a smoke
@@ -238,6 +238,27 @@ def presence_auc(table: pd.DataFrame) -> float:
     return led_auc(table["presence"].to_numpy(float), table["visible"].to_numpy(bool))
 
 
+# A peer that motion capture puts in view but the image barely shows: over half of it hidden
+# behind an obstacle or the frame's edge, or under this many pixels at 640x360.
+HIDDEN_SHARE, FEW_PIXELS = 0.5, 200
+
+
+def presence_auc_clear(table: pd.DataFrame) -> tuple[float, float]:
+    """Presence AUC without the in-view frames whose peer the image barely shows (from the
+    renderer's truth beside the test recording), and the share of in-view frames left out."""
+    truths = [pd.read_parquet(truth_path(r)) for r in table["recording"].unique()]
+    truth = pd.concat(truths)[["t_ns", "camera", "occluded_fraction", "peer_pixels"]]
+    merged = table.merge(truth, on=["t_ns", "camera"], how="left", validate="one_to_one")
+    visible = merged["visible"].to_numpy(bool)
+    barely = visible & (
+        (merged["occluded_fraction"].to_numpy(float) > HIDDEN_SHARE)
+        | (merged["peer_pixels"].to_numpy(float) < FEW_PIXELS)
+    )
+    keep = ~barely
+    auc = led_auc(merged["presence"].to_numpy(float)[keep], visible[keep])
+    return auc, float(barely.sum() / max(1, visible.sum()))
+
+
 def targets(table: pd.DataFrame, groups: dict[str, list[pd.DataFrame]]) -> list[str]:
     """The issue's checks, as lines: every Pretext run and their mean against the Dummy's, the
     Pretext against the Upperbound (same readout), presence AUC."""
@@ -264,6 +285,13 @@ def targets(table: pd.DataFrame, groups: dict[str, list[pd.DataFrame]]) -> list[
             f"(<= 0.20 / 0.40: {'yes' if np.mean(uv) <= 0.2 and np.mean(psi) <= 0.4 else 'no'}); "
             f"presence AUC {', '.join(f'{a:.3f}' for a in auc)} "
             f"(>= 0.95: {'yes' if min(auc) >= 0.95 else 'no'})"
+        )
+        clear = [presence_auc_clear(r) for r in runs]
+        lines.append(
+            f"Pretext{suffix} presence AUC without the in-view frames whose peer is over "
+            f"{HIDDEN_SHARE:.0%} hidden or under {FEW_PIXELS} px ("
+            f"{', '.join(f'{share:.0%}' for _, share in clear)} of the in-view frames): "
+            f"{', '.join(f'{a:.3f}' for a, _ in clear)}"
         )
         if f"Upperbound{suffix}" in rows.index:
             p, u = rows.loc[f"Pretext{suffix}"], rows.loc[f"Upperbound{suffix}"]

@@ -75,3 +75,22 @@ def test_an_interrupted_replica_is_resumed_and_another_config_is_not(bench, tmp_
     assert bench.reusable(config)
     other = bench.run_config("cpu", data, run_dir, 1, 1, None)  # another replica seed
     assert not bench.resumable(other) and not bench.reusable(other)
+
+
+def test_presence_auc_clear_leaves_out_only_the_barely_shown_peers(bench, tmp_path: Path) -> None:
+    import pandas as pd
+
+    recording = tmp_path / "test_room.mcap"
+    n = 8
+    t_ns = list(range(n))
+    # In view: frames 0-3 (frame 3 almost all hidden, frame 2 tiny); out of view: frames 4-7.
+    truth = pd.DataFrame({"t_ns": t_ns, "camera": "rm1", "occluded_fraction": [0, 0, 0, 0.9, 0, 0, 0, 0],
+                          "peer_pixels": [900, 900, 50, 900, 0, 0, 0, 0]})  # fmt: skip
+    truth.to_parquet(tmp_path / "test_room.truth.parquet")
+    # The model scores the two barely shown peers below every out-of-view frame.
+    presence = [0.9, 0.8, 0.1, 0.05, 0.3, 0.2, 0.4, 0.35]
+    table = pd.DataFrame({"recording": str(recording), "t_ns": t_ns, "camera": "rm1",
+                          "visible": [True] * 4 + [False] * 4, "presence": presence})  # fmt: skip
+    assert bench.presence_auc(table) == pytest.approx(0.5)
+    auc, share = bench.presence_auc_clear(table)
+    assert auc == pytest.approx(1.0) and share == pytest.approx(0.5)
