@@ -144,14 +144,18 @@ def run_config(recipe: str, data: DataConfig, run_dir: Path, seed: int, threads:
     return config
 
 
-def same_config(config: TrainConfig) -> bool:
+# How a run executes, not what it learns: a run that differs only here is the same run.
+RUN_ONLY_FIELDS = ("threads", "progress", "device", "resume")
+
+
+def same_config(config: TrainConfig, also_ignore: Sequence[str] = ()) -> bool:
     """The run folder holds a run (finished or not) of this very config."""
     saved_file = Path(config.run_dir) / "config.json"
     if not saved_file.exists():
         return False
     saved = json.loads(saved_file.read_text())
     new = json.loads(json.dumps(to_dict(config)))
-    ignore = ("threads", "progress", "device", "resume")
+    ignore = (*RUN_ONLY_FIELDS, *also_ignore)
     return {k: v for k, v in saved.items() if k not in ignore} == {
         k: v for k, v in new.items() if k not in ignore
     }

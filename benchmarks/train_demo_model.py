@@ -20,7 +20,6 @@ from pathlib import Path
 
 from ledpretext.checkpoint import load_checkpoint, save_checkpoint
 from ledpretext.config import TrainConfig
-from ledpretext.configio import to_dict
 from ledpretext.data import DataConfig
 from ledpretext.demo import DEMO_MODEL, DEMO_SEED
 from ledpretext.evaluate import load_model
@@ -28,13 +27,12 @@ from ledpretext.recipes import first_stage
 from ledpretext.train import train
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(Path(__file__).parent))
+import reproduce_table as table  # noqa: E402  (the benchmark beside this script)
 
 
 def demo_config(data_dir: Path, run_dir: Path) -> TrainConfig:
     """The cpu recipe, seed 0, on the default Table I rooms (as reproduce_table.py trains it)."""
-    sys.path.insert(0, str(Path(__file__).parent))
-    import reproduce_table as table
-
     rooms = table.Rooms.parse(table.DEFAULT_ROOMS)
     assert DEMO_SEED not in (*rooms.train, rooms.val, rooms.test)  # the demo room is unseen
     setting = table.SETTINGS["cpu"]
@@ -68,12 +66,8 @@ def main() -> int:
     config = demo_config(args.data, args.from_run or args.run_dir)
     run_dir = Path(config.run_dir)
     if args.from_run is not None:
-        saved = json.loads((run_dir / "config.json").read_text())
-        ours = json.loads(json.dumps(to_dict(config)))
-        ignore = ("run_dir", "threads", "progress", "device", "resume")
-        if {k: v for k, v in saved.items() if k not in ignore} != {
-            k: v for k, v in ours.items() if k not in ignore
-        }:
+        # The folder may be named another way than the benchmark named it.
+        if not table.same_config(config, also_ignore=("run_dir",)):
             parser.error(f"{run_dir} was trained with another config than the demo's")
         if json.loads((run_dir / "progress.json").read_text()).get("phase") != "done":
             parser.error(f"{run_dir} has not finished")
