@@ -16,7 +16,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import sys
 from pathlib import Path
 
@@ -24,13 +23,13 @@ import numpy as np
 import torch
 
 from ledpretext.checkpoint import load_checkpoint
-from ledpretext.config import LossConfig
+from ledpretext.config import LossConfig, TrainConfig
 from ledpretext.configio import from_dict
 from ledpretext.data import DataConfig, load_frames
 from ledpretext.evaluate import EvalConfig, evaluate, load_model
 from ledpretext.losses import pretext_loss
 from ledpretext.recording import Recording
-from ledpretext.train import TEMPERATURES, batch_of, clamp_at
+from ledpretext.train import TEMPERATURES, batch_of, clamp_at, eligible
 
 SIZES = (50, 100, 200, 400, 800)
 
@@ -63,11 +62,11 @@ def per_frame_losses(checkpoint: Path, val: Path, epoch_in_stage: int) -> np.nda
     return np.asarray(rows)
 
 
-def pick(losses: dict[int, np.ndarray], rows: np.ndarray, chance: float) -> int | None:
+def pick(losses: dict[int, np.ndarray], rows: np.ndarray, config: TrainConfig) -> int | None:
     """The epoch training would select on these validation frames: the lowest calibrated loss
-    among the epochs that left chance."""
+    among the epochs that left chance (`train.eligible`, with the run's config)."""
     scores = {epoch: per_frame[rows].mean(axis=0).min() for epoch, per_frame in losses.items()}
-    left = {epoch: score for epoch, score in scores.items() if score < 0.97 * chance}
+    left = {epoch: score for epoch, score in scores.items() if eligible(config, float(score))}
     return min(left, key=left.get) if left else None
 
 
@@ -95,9 +94,12 @@ def main() -> int:
                                           bootstrap=10, progress=False))  # fmt: skip
             test_uv[epoch] = summary["E_uv_median"]
         n_val = len(next(iter(losses.values())))
-        chance = math.log(2) / 4
+        config = from_dict(
+            TrainConfig,
+            load_checkpoint(run / "checkpoints" / f"epoch_{epochs[-1]:03d}.safetensors").config,
+        )
 
-        full = pick(losses, np.arange(n_val), chance)
+        full = pick(losses, np.arange(n_val), config)
         best = min(test_uv, key=test_uv.get)
         print(f"{run}: {len(losses)} epochs; the full split ({n_val} frames) picks epoch {full} "
               f"({test_uv[full]:.1f} px on the test room), the best is epoch {best} "
@@ -105,7 +107,7 @@ def main() -> int:
         for n in SIZES:
             for _ in range(args.draws):
                 start = int(rng.integers(0, max(1, n_val - n)))
-                chosen = pick(losses, np.arange(start, min(n_val, start + n)), chance)
+                chosen = pick(losses, np.arange(start, min(n_val, start + n)), config)
                 uv = test_uv[chosen] if chosen is not None else float("nan")
                 results[n].append((chosen == full, uv, test_uv[best]))
     print("\nvalidation frames | picks the full split's epoch | test E_uv of the pick (median, "

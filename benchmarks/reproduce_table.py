@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import multiprocessing as mp
 import os
 import shutil
@@ -36,7 +35,7 @@ import torch
 
 from ledpretext.config import TrainConfig
 from ledpretext.configio import to_dict
-from ledpretext.data import DataConfig, led_layout, load_frames
+from ledpretext.data import DataConfig, led_layout, load_frames, split_rows
 from ledpretext.evaluate import (
     EvalConfig,
     dummy_mean_table,
@@ -50,7 +49,7 @@ from ledpretext.metrics import led_auc
 from ledpretext.recipes import first_stage
 from ledpretext.recording import Recording
 from ledpretext.synth import SynthConfig, generate, truth_path
-from ledpretext.train import train
+from ledpretext.train import chance_loss, restart_epoch, steps_per_epoch, train
 
 # Recording lengths [min] and recipes per setting. --quick shortens the recipes' epochs (a smoke
 # run); the others train the recipes as they are.
@@ -203,13 +202,15 @@ def first_attempt(config: TrainConfig) -> dict:
     """A Pretext run up to its restart check, with no restart: its validation pretext loss per
     epoch against chance (ln 2 / n), as the restart test reads it."""
     run_dir = Path(config.run_dir)
-    judged = max(1, math.ceil(config.optim.restart_steps / _steps_per_epoch(config)))
+    recordings = [Recording.open(p) for p in config.data.all_recordings()]
+    judged = restart_epoch(config.optim, steps_per_epoch(_train_frames(config, recordings),
+                                                         config.optim.batch_size))  # fmt: skip
     config = dataclasses.replace(config, optim=dataclasses.replace(config.optim, restarts=0))
     if not (run_dir / "first_attempt.json").exists():
         shutil.rmtree(run_dir, ignore_errors=True)
         train(config, stop_after=judged)
         rows = [json.loads(x) for x in (run_dir / "metrics.jsonl").read_text().splitlines()]
-        chance = math.log(2) / 4
+        chance = chance_loss(len(led_layout(recordings).leds))
         result = {
             "judged_epoch": judged,
             "val_ratio": [r["val_loss_calibrated"] / chance for r in rows],
@@ -220,12 +221,8 @@ def first_attempt(config: TrainConfig) -> dict:
     return json.loads((run_dir / "first_attempt.json").read_text())
 
 
-def _steps_per_epoch(config: TrainConfig) -> int:
-    from ledpretext.data import split_rows
-
-    recordings = [Recording.open(p) for p in config.data.all_recordings()]
-    n = sum(len(part) for _, part in split_rows(recordings, config.data, "train", pose=False))
-    return max(1, n // config.optim.batch_size)
+def _train_frames(config: TrainConfig, recordings: Sequence[Recording]) -> int:
+    return sum(len(part) for _, part in split_rows(recordings, config.data, "train", pose=False))
 
 
 def dummy_table(data: DataConfig) -> pd.DataFrame:

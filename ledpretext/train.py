@@ -186,7 +186,7 @@ def _train_stage(
             attempt += 1
             tqdm.write(
                 f"epoch {first_epoch + epoch}: best validation loss {log.best_so_far:.4f} is still "
-                f"at chance (ln 2 / n = {chance_loss(robot):.4f}): starting again from fresh "
+                f"at chance (ln 2 / n = {chance_loss(len(robot.leds)):.4f}): starting again from fresh "
                 f"weights, attempt {attempt + 1} (seed {attempt_seed(config.seed, attempt)})"
             )
             model, optimizer, generator = _fresh(config, attempt, device, init)
@@ -472,9 +472,14 @@ def learning_rate(config: OptimConfig, step: int, steps_per_epoch: int) -> float
     return config.lr * (floor + (1 - floor) * 0.5 * (1 + math.cos(math.pi * min(1.0, progress))))
 
 
-def chance_loss(robot: RobotDescription) -> float:
+def chance_loss(n_leds: int) -> float:
     """The paper's loss of an uninformed model: every LED map at 1/2, W normalized over LEDs."""
-    return math.log(2) / len(robot.leds)
+    return math.log(2) / n_leds
+
+
+def chance_threshold(config: TrainConfig) -> float:
+    """The validation pretext loss below which a run has left chance (`optim.chance_ratio`)."""
+    return config.optim.chance_ratio * chance_loss(config.model.n_leds)
 
 
 def eligible(config: TrainConfig, val_loss: float) -> bool:
@@ -482,7 +487,7 @@ def eligible(config: TrainConfig, val_loss: float) -> bool:
     loss has left chance (an epoch at chance has found nothing, however its loss compares)."""
     if config.loss.kind != "pretext":
         return True
-    return val_loss < config.optim.chance_ratio * math.log(2) / config.model.n_leds
+    return val_loss < chance_threshold(config)
 
 
 def restart_epoch(config: OptimConfig, steps_per_epoch: int) -> int:
@@ -503,7 +508,7 @@ def restart_now(config: TrainConfig, epoch: int, log: StageLog, sampler: BatchSa
     judged = restart_epoch(o, sampler.steps)
     if judged >= o.epochs or epoch != judged:
         return False  # not now, or nothing left to restart into
-    return log.best_so_far >= o.chance_ratio * math.log(2) / config.model.n_leds
+    return log.best_so_far >= chance_threshold(config)
 
 
 def attempt_seed(seed: int, attempt: int) -> int:
