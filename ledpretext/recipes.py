@@ -35,6 +35,10 @@ class Stage:
     summary: str  # one line for progress displays and docs
     changes: Mapping[str, Choice] = field(default_factory=dict)  # dotted field -> choice
 
+    def values(self) -> dict[str, Any]:
+        """Dotted field -> the value this stage gives it."""
+        return {path: choice.value for path, choice in self.changes.items()}
+
 
 @dataclass(frozen=True)
 class Recipe:
@@ -161,8 +165,7 @@ def first_stage(recipe_name: str, config: Any) -> Any:
     recipe = get_recipe(recipe_name)
     if recipe is None:
         return dataclasses.replace(config, recipe=NO_RECIPE)
-    values = {path: choice.value for path, choice in recipe.stages[0].changes.items()}
-    return dataclasses.replace(apply_changes(config, values), recipe=recipe_name)
+    return dataclasses.replace(apply_changes(config, recipe.stages[0].values()), recipe=recipe_name)
 
 
 def parse_stage_changes(entries: Sequence[str], recipe: Recipe | None) -> dict[int, dict[str, Any]]:
@@ -213,8 +216,7 @@ def stage_plans(config: Any) -> list[StagePlan]:
     extra = parse_stage_changes(config.stage, recipe)
     plans = [StagePlan(0, recipe.stages[0].name, recipe.stages[0].summary, config)]
     for index, stage in enumerate(recipe.stages[1:], start=1):
-        values = {path: choice.value for path, choice in stage.changes.items()}
-        values |= extra.get(index, {})
+        values = stage.values() | extra.get(index, {})
         try:
             stage_config = apply_changes(config, values)
         except ConfigError as exc:
