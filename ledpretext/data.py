@@ -292,6 +292,12 @@ class FrameSet:
     def has_pose(self) -> bool:
         return self.u is not None
 
+    def network_images(self, idx: torch.Tensor, device: torch.device) -> torch.Tensor:
+        """Frames `idx` as the network takes them: float in [0, 1] on `device`, channels_last
+        (oneDNN's convolutions run about 1.4x faster on CPU in this layout)."""
+        image = self.images[idx].to(device, non_blocking=True).float().div_(255.0)
+        return image.contiguous(memory_format=torch.channels_last)
+
 
 def led_layout(recordings: Sequence[Recording]) -> RobotDescription:
     """The LED layout shared by every robot of every recording (a mismatch is an error)."""

@@ -68,8 +68,9 @@ def ensure_demo(data_dir: Path, runs_dir: Path, progress: bool = True) -> DemoFi
     if not checkpoint.is_file() or _digest(checkpoint) != _digest(DEMO_MODEL):
         _say(progress, f"[demo 2/3] the shipped model -> {checkpoint}")
         run_dir.mkdir(parents=True, exist_ok=True)
-        shutil.copyfile(DEMO_MODEL, checkpoint.with_name(checkpoint.name + ".tmp"))
-        os.replace(checkpoint.with_name(checkpoint.name + ".tmp"), checkpoint)
+        partial = checkpoint.with_name(checkpoint.name + ".tmp")
+        shutil.copyfile(DEMO_MODEL, partial)
+        os.replace(partial, checkpoint)
     table, summary_file = evaluation / "per_sample.parquet", evaluation / "summary.json"
     if not table.is_file() or table.stat().st_mtime < checkpoint.stat().st_mtime:
         _say(progress, "[demo 3/3] evaluating it on every frame of the demo room (once)")

@@ -41,8 +41,7 @@ def predict(
     mirror = None if flip_mirror is None else torch.as_tensor(flip_mirror, device=device)
     for start in range(0, len(frames), batch_size):
         idx = torch.arange(start, min(start + batch_size, len(frames)))
-        image = frames.images[idx].to(device).float().div_(255.0)
-        image = image.contiguous(memory_format=torch.channels_last)
+        image = frames.network_images(idx, device)
         result = read(model(image))
         if mirror is not None:
             mirrored = read(model(image.flip(-1)))

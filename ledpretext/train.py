@@ -407,10 +407,8 @@ def steps_per_epoch(n_frames: int, batch_size: int) -> int:
 
 
 def batch_of(frames: FrameSet, idx: torch.Tensor, device: torch.device) -> Batch:
-    image = frames.images[idx].to(device, non_blocking=True).float().div_(255.0)
     batch = {
-        # channels_last: oneDNN's convolutions run about 1.4x faster on CPU in this layout.
-        "image": image.contiguous(memory_format=torch.channels_last),
+        "image": frames.network_images(idx, device),
         "leds": frames.leds[idx].to(device),
         "led_mask": frames.led_mask[idx].to(device),
     }
