@@ -65,7 +65,7 @@ DEFAULT_ROOMS = "101,102,103:204:303"
 FIRST_ATTEMPT_ROOMS = ("151,152,153:254:353", "161,162,163:264:363", "171,172,173:274:373")
 # LEDs re-randomize every second (the paper: 5 s). With ~30x fewer frames than the paper's 116k,
 # more label draws per frame keep the LED labels from being memorized through the scene
-# (docs/method.md, "Budget"). Everything else is the synthetic lab's default.
+# (docs/method.md, "Training"). Everything else is the synthetic lab's default.
 BENCH_SYNTH = SynthConfig(led_period_s=1.0)
 FLIP = " (flip TTA)"
 

@@ -151,8 +151,8 @@ def pretext_loss(
       confidence would pay for a random label the cell reads the LED. Without it, LED maps that
       know nothing yet are most confident on the salient robot, whose cells then cost more than
       the bland background: P is pushed off the robot, the LED maps are trained where P points,
-      and the loss stays at chance (docs/method.md, "Why the pretext sat at chance"). The LED
-      maps' own gradient is the paper's either way.
+      and the loss stays at chance (docs/notebook/2026-12-22-why-the-pretext-sat-at-chance.md).
+      The LED maps' own gradient is the paper's either way.
     - `led_aux` >= 0 adds `led_aux * mean_l mapsum(BCE_l * sg(P_n))`: every LED map learns where
       P_n points, whatever W says (a heading map that starts out constant weighs one LED
       everywhere, and the other LED maps would never learn). Moves neither P nor Psi.

@@ -95,8 +95,8 @@ class LedFCN(nn.Module):
     `p_gain` multiplies the position logit. The spatial softmax that normalizes P in the pretext
     loss then runs at temperature 1 / p_gain: with a gain of 4 the position belief concentrates
     about four times faster per optimizer step, which decides whether the pretext loss leaves its
-    chance plateau within a CPU budget (docs/method.md, "Temperature of P"). The argmax readout
-    is unchanged by it.
+    chance plateau within a CPU budget (docs/notebook/2026-12-method-measurements.md, "Temperature
+    of P"). The argmax readout is unchanged by it.
     """
 
     def __init__(
