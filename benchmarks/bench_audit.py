@@ -64,9 +64,9 @@ from ledpretext.checkpoint import load_checkpoint
 from ledpretext.config import TrainConfig
 from ledpretext.configio import to_dict
 from ledpretext.data import DataConfig, SplitConfig, load_frames, split_index
-from ledpretext.evaluate import load_model, per_sample_table
+from ledpretext.evaluate import per_sample_table
 from ledpretext.metrics import summarize
-from ledpretext.predict import predict, resolve_device
+from ledpretext.predictor import Predictor, resolve_device
 from ledpretext.recording import Recording
 from ledpretext.synth import FaultConfig, SynthConfig, generate
 from ledpretext.synth.generate import START_NS
@@ -289,16 +289,16 @@ def split_errors(
     geometry, and a split whose peer is mostly behind obstacles measures occlusion, not the
     labels (docs/audits.md)."""
     ckpt = load_checkpoint(checkpoint)
-    model = load_model(ckpt, device)
+    predictor = Predictor.from_loaded(ckpt, device=device)
     if split is None:
         data = DataConfig(test_recordings=(recording,))
     else:
         data = DataConfig(recordings=(recording,), split=split)
     with Recording.open(recording) as rec:
         frames = load_frames(
-            [rec], data, "test", model.input_size, only_visible=False, progress=False
+            [rec], data, "test", predictor.input_size, only_visible=False, progress=False
         )
-    table = per_sample_table(frames, predict(model, frames, device=device), ckpt.robot.led_names)
+    table = per_sample_table(frames, predictor.predict_frameset(frames), ckpt.robot.led_names)
     summary = summarize(table, n_bootstrap=1000)
     truth_file = recording.with_name(recording.stem + ".truth.parquet")
     if truth_file.exists():

@@ -23,8 +23,7 @@ import pandas as pd
 
 from ledpretext.audit import projection
 from ledpretext.audit.predictions import predict_rows, reference_offset
-from ledpretext.checkpoint import load_checkpoint
-from ledpretext.predict import resolve_device
+from ledpretext.predictor import Predictor, resolve_device
 from ledpretext.recording import Recording
 from ledpretext.synth import FaultConfig, SynthConfig, generate
 
@@ -93,7 +92,7 @@ def main() -> int:
     args.out.mkdir(parents=True, exist_ok=True)
     device = str(resolve_device("auto"))
     recordings = cases(args)
-    ref = reference_offset(load_checkpoint(args.checkpoint), Path("-"), device)
+    ref = reference_offset(Predictor.from_checkpoint(args.checkpoint, device=device), Path("-"))
     print(f"{args.checkpoint}: {ref.note}")
     each = np.array(ref.per_recording) * [640, 360] if ref.per_recording else np.zeros((0, 2))
     print("  per recording of its data config [px at 640x360]:", np.round(each, 1).tolist())

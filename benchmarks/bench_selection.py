@@ -26,8 +26,9 @@ from ledpretext.checkpoint import load_checkpoint
 from ledpretext.config import LossConfig, TrainConfig
 from ledpretext.configio import from_dict
 from ledpretext.data import DataConfig, load_frames
-from ledpretext.evaluate import EvalConfig, evaluate, load_model
+from ledpretext.evaluate import EvalConfig, evaluate
 from ledpretext.losses import pretext_loss
+from ledpretext.predictor import load_model
 from ledpretext.recording import Recording
 from ledpretext.train import TEMPERATURES, batch_of, clamp_at, eligible
 

@@ -22,7 +22,7 @@ from ledpretext.checkpoint import load_checkpoint, save_checkpoint
 from ledpretext.config import TrainConfig
 from ledpretext.data import DataConfig
 from ledpretext.demo import DEMO_MODEL, DEMO_SEED
-from ledpretext.evaluate import load_model
+from ledpretext.predictor import load_model
 from ledpretext.recipes import first_stage
 from ledpretext.train import train
 

@@ -319,16 +319,51 @@ def led_layout(recordings: Sequence[Recording]) -> RobotDescription:
     return first
 
 
+def jpeg_size(jpeg: bytes) -> tuple[int, int] | None:
+    """(W, H) from a JPEG's frame header without decoding it; None when no header is found."""
+    if jpeg[:2] != b"\xff\xd8":
+        return None
+    i, n = 2, len(jpeg)
+    while i + 4 <= n:
+        if jpeg[i] != 0xFF:
+            return None
+        marker = jpeg[i + 1]
+        if marker == 0xFF:  # fill byte before a marker
+            i += 1
+            continue
+        if marker in (0xD8, 0x01) or 0xD0 <= marker <= 0xD7:  # markers without a length
+            i += 2
+            continue
+        length = int.from_bytes(jpeg[i + 2 : i + 4], "big")
+        # SOF0-SOF15 carry the size, except DHT (C4), JPG (C8) and DAC (CC)
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            if i + 9 > n:
+                return None
+            height = int.from_bytes(jpeg[i + 5 : i + 7], "big")
+            width = int.from_bytes(jpeg[i + 7 : i + 9], "big")
+            return (width, height) if width and height else None
+        if marker == 0xDA:  # start of scan: no frame header before it
+            return None
+        i += 2 + length
+    return None
+
+
 def decode_frame(jpeg: bytes, size: tuple[int, int]) -> np.ndarray:
-    """JPEG -> RGB uint8 at `size` (W, H), using libjpeg's DCT scaling when it reduces exactly."""
+    """JPEG -> RGB uint8 at `size` (W, H), using libjpeg's DCT scaling when it reduces exactly.
+
+    The frame size comes from the JPEG header, so a reduced decode is the only decode.
+    """
     buf = np.frombuffer(jpeg, np.uint8)
-    image = cv2.imdecode(buf, cv2.IMREAD_COLOR)
+    full = jpeg_size(jpeg)
+    flag = cv2.IMREAD_COLOR
+    if full is not None:
+        for reduced, factor in ((cv2.IMREAD_REDUCED_COLOR_4, 4), (cv2.IMREAD_REDUCED_COLOR_2, 2)):
+            if full[0] // factor >= size[0] and full[1] // factor >= size[1]:
+                flag = reduced
+                break
+    image = cv2.imdecode(buf, flag)
     if image is None:
         raise RecordingError("a camera frame is not a decodable JPEG")
-    for flag, factor in ((cv2.IMREAD_REDUCED_COLOR_4, 4), (cv2.IMREAD_REDUCED_COLOR_2, 2)):
-        if image.shape[1] // factor >= size[0] and image.shape[0] // factor >= size[1]:
-            image = cv2.imdecode(buf, flag)
-            break
     if (image.shape[1], image.shape[0]) != size:
         image = cv2.resize(image, size, interpolation=cv2.INTER_AREA)
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)

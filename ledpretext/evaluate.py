@@ -14,7 +14,6 @@ from typing import BinaryIO, Literal
 
 import numpy as np
 import pandas as pd
-import torch
 
 from ledpretext.augment import mirror_permutation_for
 from ledpretext.baselines import DummyMean
@@ -23,7 +22,7 @@ from ledpretext.configio import from_dict
 from ledpretext.data import DataConfig, FrameSet, Split, load_frames, split_rows
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
 from ledpretext.metrics import heading_error, position_error, summarize
-from ledpretext.model import LedFCN, ModelConfig, build_model
+from ledpretext.predictor import Backend, Predictor, resolve_device
 from ledpretext.recording import Recording
 
 
@@ -41,30 +40,13 @@ class EvalConfig:
     flip_tta: bool = False
     bootstrap: int = 2000  # bootstrap resamples for the 95% confidence intervals
     device: str = "auto"
+    # Inference backend (ledpretext.predictor): "auto" takes the fastest that agrees with torch.
+    backend: Backend = "auto"
     progress: bool = True
 
     def validate(self) -> None:
         if self.bootstrap < 1:
             raise ConfigError(f"must be >= 1, got {self.bootstrap}", field="bootstrap")
-
-
-def load_model(ckpt: Checkpoint, device: torch.device | str = "cpu") -> LedFCN:
-    """Rebuild the network a checkpoint was trained with, its weights loaded, in eval mode."""
-    try:
-        model_cfg = from_dict(ModelConfig, ckpt.config["model"], prefix="model.")
-    except Exception as exc:
-        raise CheckpointError(
-            f"checkpoint config has no usable model section: {exc}", ckpt.path
-        ) from exc
-    model = build_model(model_cfg, n_leds=len(ckpt.robot.leds))
-    try:
-        model.load_state_dict(ckpt.state_dict)
-    except RuntimeError as exc:
-        first = str(exc).splitlines()[0:2]
-        raise CheckpointError(
-            f"weights do not fit architecture {model_cfg.builder!r}: {' '.join(first)}", ckpt.path
-        ) from exc
-    return model.to(device).eval()
 
 
 def per_sample_table(
@@ -108,8 +90,6 @@ def per_sample_table(
 
 def evaluate(config: EvalConfig) -> dict:
     """Evaluate a checkpoint; writes per_sample.parquet and summary.json, returns the summary."""
-    from ledpretext.predict import predict, resolve_device
-
     config.validate()
     ckpt = load_checkpoint(config.checkpoint)
     mirror = flip_permutation(ckpt) if config.flip_tta else None  # before any frame is decoded
@@ -119,16 +99,20 @@ def evaluate(config: EvalConfig) -> dict:
     for rec in recordings:
         for robot in rec.robots.values():
             check_led_layout(ckpt, robot, rec.path)
-    device = resolve_device(config.device)
-    model = load_model(ckpt, device)
+    predictor = Predictor.from_loaded(ckpt, config.backend, resolve_device(config.device))
     split_cfg, split = eval_split(recordings, data_cfg, config.split)
     frames = load_frames(
-        recordings, split_cfg, split, model.input_size, only_visible=False, progress=config.progress
+        recordings,
+        split_cfg,
+        split,
+        predictor.input_size,
+        only_visible=False,
+        progress=config.progress,
     )
     if not bool(frames.visible.any()):
         names = ", ".join(str(p) for p in paths)
         raise RecordingError(f"no frame with a visible peer in the {config.split} split of {names}")
-    pred = predict(model, frames, device=device, refine=config.refine, flip_mirror=mirror)
+    pred = predictor.predict_frameset(frames, refine=config.refine, flip_mirror=mirror)
     table = per_sample_table(frames, pred, ckpt.robot.led_names)
     summary = summarize(table, n_bootstrap=config.bootstrap)
     summary |= {

@@ -46,7 +46,7 @@ from ledpretext.errors import CheckpointError, ConfigError, RecordingError
 from ledpretext.losses import pretext_loss, upperbound_loss
 from ledpretext.metrics import heading_error, position_error
 from ledpretext.model import LedFCN, ModelOutput, build_model
-from ledpretext.predict import predict, resolve_device
+from ledpretext.predictor import Predictor, resolve_device
 from ledpretext.progress import ProgressLog
 from ledpretext.recipes import StagePlan, stage_plans
 from ledpretext.recording import Recording
@@ -311,7 +311,7 @@ def validate(model: LedFCN, frames: FrameSet, ctx: StageContext, epoch: int) -> 
                   "val_led_temperature": temperatures[best]}  # fmt: skip
     if kind == "upperbound" and frames.has_pose and bool(frames.visible.any()):  # type: ignore[union-attr]
         visible = frames.visible.numpy()  # type: ignore[union-attr]
-        pred = predict(model, frames, device=ctx.device)
+        pred = Predictor(model, device=ctx.device).predict_frameset(frames)
         true_uv = np.stack([frames.u.numpy(), frames.v.numpy()], 1)[visible]  # type: ignore[union-attr]
         pred_uv = np.stack([pred["u"], pred["v"]], 1)[visible]
         scale = 640.0 / model.input_size[0]  # report in 640-px-wide pixels, the paper's unit

@@ -25,7 +25,7 @@ from app.services.compare import (
 )
 from app.services.inference import FrameMaps
 from ledpretext.checkpoint import load_checkpoint, save_checkpoint
-from ledpretext.evaluate import load_model
+from ledpretext.predictor import load_model
 
 # ============================================================================================
 # Pure parts

@@ -18,8 +18,9 @@ from ledpretext.checkpoint import load_checkpoint, save_checkpoint
 from ledpretext.config import LossConfig, OptimConfig, TrainConfig
 from ledpretext.data import DataConfig, SplitConfig
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
-from ledpretext.evaluate import EvalConfig, evaluate, flip_permutation, load_model
+from ledpretext.evaluate import EvalConfig, evaluate, flip_permutation
 from ledpretext.model import ModelConfig, build_model
+from ledpretext.predictor import load_model
 from ledpretext.robots import robomaster_s1
 from ledpretext.synth import SynthConfig, generate
 from ledpretext.train import (

@@ -32,13 +32,12 @@ import torch
 from scipy import stats
 from tqdm import tqdm
 
-from ledpretext import readout
 from ledpretext.augment import mirror_permutation_for
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
 from ledpretext.configio import from_dict
-from ledpretext.data import DataConfig, apply_self_mask, decode_frame, read_exclusions, split_index
+from ledpretext.data import DataConfig, read_exclusions, split_index
 from ledpretext.errors import ConfigError, LedpretextError
-from ledpretext.evaluate import load_model
+from ledpretext.predictor import Prediction, Predictor
 from ledpretext.recording import Recording
 
 
@@ -139,22 +138,21 @@ def predict_rows(
     asked[0] |= ~held_out
     preds = np.full((len(ckpts), len(index), len(columns)), np.nan)
     notes = [f"{p}: {t.note}" for p, t in zip(checkpoints, trained, strict=True)]
-    mirrors: list[torch.Tensor | None] = []
+    predictors = [Predictor.from_loaded(c, device=device) for c in ckpts]
+    mirrors: list[np.ndarray | None] = []
     for path, ckpt in zip(checkpoints, ckpts, strict=True):
         try:
-            mirrors.append(
-                torch.as_tensor(mirror_permutation_for(ckpt.robot)) if flip_tta else None
-            )
+            mirrors.append(mirror_permutation_for(ckpt.robot) if flip_tta else None)
         except ValueError as exc:
             mirrors.append(None)
             notes.append(f"{path}: read without the test-time flip ({exc})")
     bar = tqdm(
         total=int(asked.sum()), desc="predict", unit="row", disable=not progress, leave=False
     )
-    for k, ckpt in enumerate(ckpts):
+    for k, predictor in enumerate(predictors):
         rows = np.flatnonzero(asked[k])
         if len(rows):
-            preds[k, rows] = _predict(rec, ckpt, rows, device, batch_size, bar, mirrors[k])
+            preds[k, rows] = _predict(rec, predictor, rows, batch_size, bar, mirrors[k])
     bar.close()
     # Position and presence from one model: two models' peaks may sit on different parts of the
     # robot, and their average on neither. LED probabilities and heading pool every model that
@@ -174,8 +172,8 @@ def predict_rows(
     for j, column in enumerate(columns):
         out[column] = values[:, j]
     refs = []
-    for path, ckpt in zip(checkpoints, ckpts, strict=True):
-        ref = reference_offset(ckpt, Path(rec.path), device, batch_size)
+    for path, predictor in zip(checkpoints, predictors, strict=True):
+        ref = reference_offset(predictor, Path(rec.path), batch_size)
         refs.append(ref)
         notes.append(f"{path}: {ref.note}")
     widths = np.array([rec.cameras[c].width for c in index["camera"]], np.float64)
@@ -201,9 +199,8 @@ class ReferenceOffset:
 
 
 def reference_offset(
-    ckpt: Checkpoint,
+    predictor: Predictor,
     audited: Path,
-    device: str | torch.device,
     batch_size: int = 64,
     rows_per_recording: int = 600,
 ) -> ReferenceOffset:
@@ -222,8 +219,9 @@ def reference_offset(
     """
     from ledpretext.audit.projection import fit_offsets, robust_rows  # it imports `aligned`
 
+    assert predictor.checkpoint is not None
     try:
-        data = from_dict(DataConfig, ckpt.config.get("data", {}), prefix="data.")
+        data = from_dict(DataConfig, predictor.checkpoint.config.get("data", {}), prefix="data.")
     except ConfigError as exc:
         return ReferenceOffset(note=f"no reference offset (unreadable data config: {exc})")
     per_room: list[np.ndarray] = []
@@ -240,7 +238,7 @@ def reference_offset(
                         rows = rows[np.linspace(0, len(rows) - 1, rows_per_recording).astype(int)]
                     if len(rows) < 30:
                         continue
-                    pred = _predict(rec, ckpt, rows, device, batch_size, bar)
+                    pred = _predict(rec, predictor, rows, batch_size, bar)
                     cams = index["camera"].to_numpy()[rows]
                     w = np.array([rec.cameras[c].width for c in cams], np.float64)
                     h = np.array([rec.cameras[c].height for c in cams], np.float64)
@@ -309,64 +307,43 @@ def ensemble_headings(psi: np.ndarray) -> np.ndarray:
 
 def _predict(
     rec: Recording,
-    ckpt: Checkpoint,
+    predictor: Predictor,
     rows: np.ndarray,
-    device: str | torch.device,
     batch_size: int,
     bar: tqdm,
-    mirror: torch.Tensor | None = None,
+    mirror: np.ndarray | None = None,
 ) -> np.ndarray:
-    """(len(rows), 3 + n + 2) readouts of one checkpoint, in recording pixels; with `mirror` (the
-    LED mirror permutation) heading and LED probabilities are the test-time flip's."""
-    device = torch.device(device)
-    model = load_model(ckpt, device)
-    mask = ckpt.config.get("data", {}).get("self_mask", DataConfig().self_mask)
-    self_mask = None if mask is None else tuple(float(x) for x in mask)
-    size = tuple(model.input_size)
-    index = rec.index
-    n_out = 5 + len(rec.led_names)
-    result = np.full((len(rows), n_out), np.nan)
-    read = readout.Readout(model.stride)
+    """(len(rows), 3 + n + 2) readouts of one checkpoint, in recording pixels: u, v, psi, the LED
+    probabilities, p_peak, p_max_logit; with `mirror` (the LED mirror permutation) heading and
+    LED probabilities are the test-time flip's, the rest the plain pass's."""
+    result = np.full((len(rows), 5 + len(rec.led_names)), np.nan)
     for start in range(0, len(rows), batch_size):
         part = rows[start : start + batch_size]
-        images, ok = [], []
-        for i, row in enumerate(part):
-            try:
-                images.append(decode_frame(rec.jpeg(int(row)), size))  # type: ignore[arg-type]
-                ok.append(i)
-            except LedpretextError:
-                continue  # undecodable: no prediction (the data audit names it)
+        jpegs = [rec.jpeg(int(row)) for row in part]
+        try:
+            pred, ok = predictor.predict(jpegs, flip_mirror=mirror), np.arange(len(part))
+        except LedpretextError:  # an undecodable frame: read the others one by one
+            pred, ok = _predict_decodable(predictor, jpegs, mirror)
         bar.update(len(part))
-        if not images:
-            continue
-        batch = np.stack(images)
-        apply_self_mask(batch, self_mask)  # type: ignore[arg-type]
-        tensor = torch.from_numpy(batch).permute(0, 3, 1, 2).float().div_(255.0).to(device)
-        with torch.no_grad():
-            out = model(tensor)
-            plain = read(out)
-            uv = plain.uv.cpu().numpy()
-            peak = peak_mass(plain.p_n).cpu().numpy()
-            strength = out.p_logit.flatten(1).max(dim=1).values.cpu().numpy()
-            if mirror is not None:  # heading and LEDs from both passes, the rest from the plain one
-                mirrored = read(model(tensor.flip(-1)))
-                plain = readout.flip_average(plain, mirrored, float(size[0]), mirror)
-            psi = plain.psi.cpu().numpy()
-            leds = plain.led_prob.cpu().numpy()
-        cams = index["camera"].to_numpy()[part[ok]]
-        sx = np.array([rec.cameras[c].width / size[0] for c in cams])
-        sy = np.array([rec.cameras[c].height / size[1] for c in cams])
-        result[start + np.array(ok)] = np.column_stack(
-            [uv[:, 0] * sx, uv[:, 1] * sy, psi, leds, peak, strength]
-        )
+        if len(ok):
+            result[start + ok] = np.column_stack(
+                [pred.uv_plain, pred.psi, pred.led_prob, pred.p_peak, pred.p_max_logit]
+            )
     return result
 
 
-def peak_mass(p_n: torch.Tensor) -> torch.Tensor:
-    """(B,) mass of the normalized map (B, h, w) in the 3x3 cells around its argmax."""
-    pooled = torch.nn.functional.avg_pool2d(p_n[:, None], 3, stride=1, padding=1) * 9.0
-    at = p_n.flatten(1).argmax(dim=1)
-    return pooled.flatten(1).gather(1, at[:, None])[:, 0]
+def _predict_decodable(
+    predictor: Predictor, jpegs: Sequence[bytes], mirror: np.ndarray | None
+) -> tuple[Prediction, np.ndarray]:
+    """The frames that decode, and their positions in `jpegs` (the data audit names the rest)."""
+    ok = []
+    for i, jpeg in enumerate(jpegs):
+        try:
+            predictor.network_input([jpeg])
+        except LedpretextError:
+            continue
+        ok.append(i)
+    return predictor.predict([jpegs[i] for i in ok], flip_mirror=mirror), np.array(ok, np.int64)
 
 
 def aligned(predictions: pd.DataFrame, index: pd.DataFrame, column: str) -> np.ndarray:

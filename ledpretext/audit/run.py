@@ -303,7 +303,7 @@ def _azimuths(specs: Sequence[LedSpec], names: Sequence[str]) -> np.ndarray:
 def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
     """Audit a recording (with the checkpoints' predictions) and store it; returns the run id."""
     from ledpretext.audit.predictions import predict_rows
-    from ledpretext.predict import resolve_device
+    from ledpretext.predictor import resolve_device
 
     if not Path(recording).is_file():
         raise ConfigError(f"no such recording: {recording}", field="recording")

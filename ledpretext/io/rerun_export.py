@@ -12,13 +12,16 @@ import math
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 
 from ledpretext.errors import ConfigError
 from ledpretext.recording import Recording
+
+if TYPE_CHECKING:  # torch loads only when a checkpoint is exported
+    from ledpretext.predictor import FrameMaps, Predictor
 
 TRUTH_RGB = (60, 220, 90)  # the dashboard's colours: green truth, magenta prediction
 PRED_RGB = (235, 60, 200)
@@ -72,7 +75,7 @@ def export_rerun(
     if config.batch < 1:
         raise ConfigError(f"must be >= 1, got {config.batch}", field="batch")
     with Recording.open(recording) as rec:
-        predictor = None if config.checkpoint is None else _Predictor(config, rec)
+        predictor = None if config.checkpoint is None else _predictor(config, rec)
         stream = rr.RecordingStream("ledpretext", recording_id=f"ledpretext:{Path(recording).name}")
         stream.save(out)
         frames = _selected_frames(rec.index, config)
@@ -112,66 +115,17 @@ def _chunks(items: Sequence[Any], size: int) -> Iterator[Sequence[Any]]:
 # --- the model side ---
 
 
-@dataclass
-class FrameMaps:
-    """One frame's maps (output grid) and readouts, predictions scaled to the camera's pixels."""
+def _predictor(config: RerunExportConfig, rec: Recording) -> Predictor:
+    """The checkpoint's Predictor, its LED layout checked against the recording's robots."""
+    from ledpretext.checkpoint import check_led_layout
+    from ledpretext.predictor import Predictor
 
-    p: np.ndarray  # (h, w) presence, sigmoid
-    psi: np.ndarray  # (h, w) per-cell heading atan2(S, C) [rad]
-    led: np.ndarray  # (n, h, w) LED-on probabilities
-    uv: np.ndarray  # (2,) predicted position [camera px]
-    heading: float  # predicted psi [rad]
-    led_prob: np.ndarray  # (n,)
-
-
-class _Predictor:
-    """A checkpoint's network with the preprocessing training used (decode size, self mask)."""
-
-    def __init__(self, config: RerunExportConfig, rec: Recording) -> None:
-        from ledpretext.checkpoint import check_led_layout, load_checkpoint
-        from ledpretext.data import DataConfig
-        from ledpretext.evaluate import load_model
-
-        assert config.checkpoint is not None
-        self.ckpt = load_checkpoint(config.checkpoint)
-        for robot in rec.robots.values():
-            check_led_layout(self.ckpt, robot, rec.path)
-        self.model = load_model(self.ckpt, config.device)
-        self.device = config.device
-        data = self.ckpt.config.get("data", {})
-        mask = data["self_mask"] if "self_mask" in data else DataConfig().self_mask
-        self.self_mask = None if mask is None else tuple(float(x) for x in mask)
-        self.led_names = self.ckpt.robot.led_names
-        self.rec = rec
-
-    def maps(self, jpegs: Sequence[bytes]) -> list[FrameMaps]:
-        import torch
-
-        from ledpretext import readout
-        from ledpretext.data import apply_self_mask, decode_frame
-
-        width, height = self.model.input_size
-        images = np.stack([decode_frame(j, (width, height)) for j in jpegs])
-        apply_self_mask(images, self.self_mask)  # type: ignore[arg-type]
-        batch = torch.from_numpy(images).permute(0, 3, 1, 2).float().div_(255.0).to(self.device)
-        with torch.no_grad():
-            out = self.model(batch)
-        p_n = readout.normalize_p(out.p_logit)
-        uv = readout.position(out.p_logit, self.model.stride).cpu().numpy()
-        psi = readout.heading(p_n, out.sin, out.cos).cpu().numpy()
-        led_prob = readout.led_probabilities(p_n, out.led).cpu().numpy()
-        p, sin, cos, led = (x.cpu().numpy() for x in (out.p, out.sin, out.cos, out.led))
-        return [
-            FrameMaps(
-                p=p[i],
-                psi=np.arctan2(sin[i], cos[i]),
-                led=led[i],
-                uv=uv[i].astype(np.float64),  # input px; scaled per camera in _log_frame
-                heading=float(psi[i]),
-                led_prob=led_prob[i],
-            )
-            for i in range(len(jpegs))
-        ]
+    assert config.checkpoint is not None
+    predictor = Predictor.from_checkpoint(config.checkpoint, device=config.device)
+    assert predictor.checkpoint is not None
+    for robot in rec.robots.values():
+        check_led_layout(predictor.checkpoint, robot, rec.path)
+    return predictor
 
 
 # --- logging one frame ---
@@ -183,7 +137,7 @@ def _log_frame(
     rows: pd.DataFrame,
     jpeg: bytes,
     maps: FrameMaps | None,
-    predictor: _Predictor | None,
+    predictor: Predictor | None,
 ) -> None:
     import rerun as rr
 
@@ -213,16 +167,16 @@ def _log_frame(
                 stream.log(f"leds/{cam_id}/{peer}/{name}", rr.Scalars(float(row[f"led_{name}"])))
     if maps is None or predictor is None:
         return
-    width, height = predictor.model.input_size
+    width, height = maps.input_size
     uv = maps.uv * (cam.width / width, cam.height / height)
     stream.log(f"{base}/prediction", rr.Points2D([uv], radii=3.0, colors=[PRED_RGB]))
-    dx, dy = arrow_direction(maps.heading)
+    dx, dy = arrow_direction(maps.psi)
     stream.log(
         f"{base}/prediction/heading",
         rr.Arrows2D(origins=[uv], vectors=[[dx * arrow, dy * arrow]], colors=[PRED_RGB]),
     )
     stream.log(f"maps/{cam_id}/p", rr.Image(colormap(maps.p)))
-    stream.log(f"maps/{cam_id}/psi", rr.Image(heading_colours(maps.psi, maps.p)))
+    stream.log(f"maps/{cam_id}/psi", rr.Image(heading_colours(maps.psi_map(), maps.p)))
     for k, name in enumerate(predictor.led_names):
         stream.log(f"maps/{cam_id}/led/{name}", rr.Image(colormap(maps.led[k])))
         stream.log(f"leds/{cam_id}/predicted/{name}", rr.Scalars(float(maps.led_prob[k])))
@@ -231,7 +185,7 @@ def _log_frame(
             continue
         errors = f"errors/{cam_id}/{row['peer']}"
         e_uv = float(np.hypot(uv[0] - row["u"], uv[1] - row["v"]))
-        e_psi = math.degrees(abs((maps.heading - row["psi"] + math.pi) % (2 * math.pi) - math.pi))
+        e_psi = math.degrees(abs((maps.psi - row["psi"] + math.pi) % (2 * math.pi) - math.pi))
         stream.log(f"{errors}/E_uv", rr.Scalars(e_uv))
         stream.log(f"{errors}/E_psi", rr.Scalars(e_psi))
 
