@@ -600,36 +600,35 @@ def self_check_batch(size: tuple[int, int], n: int = 4) -> torch.Tensor:
     return torch.nn.functional.interpolate(coarse, size=(height, width), mode="bilinear")
 
 
+# Float32 kernels differ in summation order: maps within this share of their scale agree.
+MAP_TOLERANCE = 1e-3
+
+
 def agreement(
     expected: tuple[torch.Tensor, ...], got: tuple[torch.Tensor, ...], stride: readout.Stride
 ) -> tuple[bool, str]:
-    """Whether a backend's output gives the reference's readouts: the same argmax cell where
-    the reference's top two logits are apart by more than the maps differ, headings within
-    HEADING_TOLERANCE_DEG."""
+    """Whether a backend's output is the reference's up to float rounding: every map within
+    MAP_TOLERANCE of its scale, the same argmax cell wherever the reference's top two logits are
+    apart by more than the maps differ, headings within HEADING_TOLERANCE_DEG."""
+    got = tuple(g.to(e.device) for g, e in zip(got, expected, strict=True))
+    for key, g, e in zip(OUTPUT_KEYS, got, expected, strict=True):
+        if g.shape != e.shape:
+            return False, f"{key} of shape {tuple(g.shape)}, expected {tuple(e.shape)}"
+        worst = float((g - e).abs().max())
+        if not worst <= MAP_TOLERANCE * (1.0 + float(e.abs().max())):  # NaN fails too
+            return False, f"{key} differs by {worst:.2g}"
     ref = ModelOutput(**dict(zip(OUTPUT_KEYS, expected, strict=True)))
-    out = ModelOutput(
-        **dict(
-            zip(
-                OUTPUT_KEYS,
-                (g.to(e.device) for g, e in zip(got, expected, strict=True)),
-                strict=True,
-            )
-        )
-    )
-    if out.p_logit.shape != ref.p_logit.shape:
-        return (
-            False,
-            f"maps of shape {tuple(out.p_logit.shape)}, expected {tuple(ref.p_logit.shape)}",
-        )
+    out = ModelOutput(**dict(zip(OUTPUT_KEYS, got, strict=True)))
     diff = float((out.p_logit - ref.p_logit).abs().max())
     read = readout.Readout(stride)
     a, b = read(ref), read(out)
     top2 = ref.p_logit.flatten(1).topk(2, dim=1).values
     clear = (top2[:, 0] - top2[:, 1]) > 2 * diff
-    same_cell = bool((a.uv[clear] == b.uv[clear]).all())
+    if not bool((a.uv[clear] == b.uv[clear]).all()):
+        return False, "a different argmax cell"
     dpsi = float(readout.wrap_angle(a.psi - b.psi).abs().max().rad2deg())
     note = f"max P logit difference {diff:.1e}, heading {dpsi:.3f} deg"
-    return same_cell and dpsi <= HEADING_TOLERANCE_DEG, note
+    return dpsi <= HEADING_TOLERANCE_DEG, note
 
 
 def peak_mass(p_n: torch.Tensor) -> torch.Tensor:

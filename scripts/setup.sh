@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Creates .venv and installs ledpretext with its test extras. Idempotent: pip runs again only
+# Creates .venv and installs ledpretext with its test extras and the fast inference backend. Idempotent: pip runs again only
 # when pyproject.toml (or this script) changed since the last successful set-up.
 # torch 2.13.0 goes first: it is the CPU wheel; a bare `torch` would pull a multi-GB CUDA build.
 set -euo pipefail
@@ -15,5 +15,5 @@ if [ -f "$stamp" ] && [ "$(cat "$stamp")" = "$want" ] && .venv/bin/python -c "im
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet "torch==2.13.0"
-.venv/bin/python -m pip install --quiet -e ".[test]"
+.venv/bin/python -m pip install --quiet -e ".[test,fast]"
 echo "$want" > "$stamp"
