@@ -21,6 +21,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
@@ -79,10 +80,29 @@ def frame_path(recording: str, row: int, checkpoint: str) -> str:
     )
 
 
-def timed_gets(port: int, paths: list[str]) -> tuple[np.ndarray, list[str]]:
-    """Latency [ms] of each GET over one keep-alive connection, and the X-Maps-Cache states."""
+class Phase(NamedTuple):
+    """One run of GETs: latency [ms] each, X-Maps-Cache states, the server's stage times [ms]."""
+
+    ms: np.ndarray
+    states: list[str]
+    stages: list[dict[str, float]]
+    cpu_s: float = 0.0
+
+
+def server_timing(header: str | None) -> dict[str, float]:
+    """{stage: ms} of a Server-Timing header ("decode;dur=1.20, overlay;dur=2.31")."""
+    out = {}
+    for part in (header or "").split(","):
+        name, _, dur = part.strip().partition(";dur=")
+        if name and dur:
+            out[name] = float(dur)
+    return out
+
+
+def timed_gets(port: int, paths: list[str]) -> Phase:
+    """Latency [ms] of each GET over one keep-alive connection, with its cache state and stages."""
     conn = http.client.HTTPConnection("127.0.0.1", port, timeout=60)
-    times, states = [], []
+    times, states, stages = [], [], []
     for path in paths:
         started = time.perf_counter()
         conn.request("GET", path)
@@ -91,39 +111,47 @@ def timed_gets(port: int, paths: list[str]) -> tuple[np.ndarray, list[str]]:
         times.append((time.perf_counter() - started) * 1000)
         assert response.status == 200 and body[:2] == b"\xff\xd8", (response.status, body[:200])
         states.append(response.getheader("X-Maps-Cache") or "")
+        stages.append(server_timing(response.getheader("Server-Timing")))
     conn.close()
-    return np.array(times), states
+    return Phase(np.array(times), states, stages)
 
 
-def summary(name: str, ms: np.ndarray, cpu_s: float, target: str) -> None:
+def summary(name: str, phase: Phase, target: str) -> None:
+    ms = phase.ms
     print(
         f"{name:<34} median {np.median(ms):6.1f} ms   p95 {np.percentile(ms, 95):6.1f} ms   "
-        f"CPU {cpu_s * 1000 / len(ms):5.1f} ms/frame   (n={len(ms)}; target {target})"
+        f"CPU {phase.cpu_s * 1000 / len(ms):5.1f} ms/frame   (n={len(ms)}; target {target})"
     )
+    names = list(dict.fromkeys(name for stages in phase.stages for name in stages))
+    parts = []
+    for stage in names:
+        values = [stages.get(stage, 0.0) for stages in phase.stages]
+        parts.append(f"{stage} {np.median(values):.2f}/{np.percentile(values, 95):.2f}")
+    if parts:
+        print(f"  server stages, median/p95 [ms]: {', '.join(parts)}")
 
 
-def timed_phase(port: int, paths: list[str]) -> tuple[np.ndarray, list[str], float]:
+def timed_phase(port: int, paths: list[str]) -> Phase:
     """timed_gets plus the CPU time this process (client and server) spent on it [s].
 
     On a machine shared with other jobs the wall times grow; the CPU time per frame tells what a
     request costs, whatever else runs.
     """
     started = time.process_time()
-    ms, states = timed_gets(port, paths)
-    return ms, states, time.process_time() - started
+    phase = timed_gets(port, paths)
+    return phase._replace(cpu_s=time.process_time() - started)
 
 
 def bench_latency(server: Server, recording: str, checkpoint: str, rows: list[int]) -> None:
     paths = [frame_path(recording, r, checkpoint) for r in rows]
-    cold, states, cold_cpu = timed_phase(server.port, paths)
-    assert set(states) == {"miss"}, states
-    warm, states, warm_cpu = timed_phase(server.port, paths)
-    assert set(states) == {"hit"}, states
-    summary("frame + overlays, uncached maps", cold, cold_cpu, "p95 <= 150 ms")
-    summary("frame + overlays, cached maps", warm, warm_cpu, "p95 <= 30 ms")
+    cold = timed_phase(server.port, paths)
+    assert set(cold.states) == {"miss"}, cold.states
+    warm = timed_phase(server.port, paths)
+    assert set(warm.states) == {"hit"}, warm.states
+    summary("frame + overlays, uncached maps", cold, "p95 <= 40 ms")
+    summary("frame + overlays, cached maps", warm, "p95 <= 20 ms")
     other = [frame_path(recording, r, checkpoint).replace(OVERLAYS, "gt") for r in rows]
-    plain, _, plain_cpu = timed_phase(server.port, other)
-    summary("frame + ground truth only", plain, plain_cpu, "-")
+    summary("frame + ground truth only", timed_phase(server.port, other), "-")
 
 
 def bench_scrub(server: Server, recording: str, checkpoint: str, n_rows: int, total: int) -> None:

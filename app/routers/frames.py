@@ -6,11 +6,12 @@ import math
 
 import cv2
 import numpy as np
-from fastapi import APIRouter, Query, Response
+from fastapi import APIRouter, BackgroundTasks, Query, Response
 
 from app.errors import bad_request
 from app.routers import ServicesDep
 from app.schemas import OVERLAYS, FrameInfo, MapsResponse, Readout, Truth
+from app.services.frames import Stages
 from app.services.overlay import TruthMarks
 
 router = APIRouter(tags=["frames"])
@@ -61,6 +62,7 @@ def frame_info(services, recording: str, row: int) -> FrameInfo:
 )
 def frame(
     services: ServicesDep,
+    background: BackgroundTasks,
     recording: str = Query(description="recording id"),
     row: int = Query(description="index row"),
     checkpoint: str | None = Query(default=None, description="checkpoint id (for map overlays)"),
@@ -71,24 +73,36 @@ def frame(
     format: str = Query(default="jpeg", pattern="^(jpeg|png)$"),  # noqa: A002
     quality: int = Query(default=88, ge=30, le=100),
 ) -> Response:
-    """The camera frame with the chosen overlays, rendered server-side (OpenCV)."""
+    """The camera frame with the chosen overlays, rendered server-side (OpenCV).
+
+    The Server-Timing header gives the stages' times [ms]; new maps reach the disk cache after the
+    response (the memory cache has them at once).
+    """
     layers = _overlays(overlays)
     if not checkpoint:
         layers = [x for x in layers if x == "gt"]  # map layers need a checkpoint
     options = services.frames.options(recording, layers, opacity, led, width)
-    image, state = services.frames.render(recording, row, checkpoint or None, options)
-    if format == "png":
-        ok, data = cv2.imencode(".png", image)
-        media = "image/png"
-    else:
-        ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
-        media = "image/jpeg"
+    stages = Stages()
+    image, state = services.frames.render(
+        recording, row, checkpoint or None, options, stages, background.add_task
+    )
+    with stages.time("encode"):
+        if format == "png":
+            ok, data = cv2.imencode(".png", image)
+            media = "image/png"
+        else:
+            ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            media = "image/jpeg"
     if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
         raise bad_request("the frame could not be encoded")
     return Response(
         data.tobytes(),
         media_type=media,
-        headers={"X-Maps-Cache": state, "Cache-Control": "private, max-age=60"},
+        headers={
+            "X-Maps-Cache": state,
+            "Server-Timing": stages.header(),
+            "Cache-Control": "private, max-age=60",
+        },
     )
 
 

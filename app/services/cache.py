@@ -90,6 +90,17 @@ class MapCache:
         return maps
 
     def put(self, key: str, maps: FrameMaps) -> None:
+        """Keep the maps in memory and write them to disk."""
+        self.remember(key, maps)
+        self.write(key, maps)
+
+    def remember(self, key: str, maps: FrameMaps) -> None:
+        """Keep the maps in memory only; `write` them later to keep them across restarts."""
+        with self._lock:
+            self._remember(key, maps)
+
+    def write(self, key: str, maps: FrameMaps) -> None:
+        """Write the maps to disk (atomically: a reader never sees half a file)."""
         data = maps.to_bytes()
         path = self.path(key)
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -100,7 +111,6 @@ class MapCache:
             old = self._files.pop(path, 0)
             self._bytes += len(data) - old
             self._files[path] = len(data)
-            self._remember(key, maps)
             self._evict()
 
     def _remember(self, key: str, maps: FrameMaps) -> None:

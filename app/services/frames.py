@@ -6,10 +6,14 @@ frame (or a batch, for video export) and the result is cached.
 
 from __future__ import annotations
 
+import contextlib
+import logging
 import math
 import threading
-from collections.abc import Sequence
+import time
+from collections.abc import Callable, Iterator, Sequence
 
+import cv2
 import numpy as np
 import pandas as pd
 
@@ -17,8 +21,66 @@ from app.errors import ApiError, bad_request, not_found
 from app.services.cache import MapCache
 from app.services.catalog import Catalog, finite_or_none
 from app.services.inference import FrameMaps
-from app.services.overlay import TruthMarks, ViewOptions, render_view, truth_of
+from app.services.overlay import TruthMarks, ViewOptions, draw_view, truth_of
+from ledpretext.errors import RecordingError
 from ledpretext.recording import Recording
+
+log = logging.getLogger(__name__)
+
+Defer = Callable[..., object]  # defer(fn, *args): run fn(*args) after the response is sent
+
+# libjpeg decodes at 1/4 or 1/2 scale in its DCT, far cheaper than decoding whole and resizing.
+REDUCED_DECODES = ((cv2.IMREAD_REDUCED_COLOR_4, 4), (cv2.IMREAD_REDUCED_COLOR_2, 2))
+
+
+class Stages:
+    """Wall times [ms] of the named stages of one request, for its Server-Timing header."""
+
+    def __init__(self) -> None:
+        self.ms: dict[str, float] = {}
+
+    @contextlib.contextmanager
+    def time(self, name: str) -> Iterator[None]:
+        started = time.perf_counter()
+        try:
+            yield
+        finally:
+            elapsed = (time.perf_counter() - started) * 1000
+            self.ms[name] = self.ms.get(name, 0.0) + elapsed
+
+    def header(self) -> str:
+        return ", ".join(f"{name};dur={ms:.2f}" for name, ms in self.ms.items())
+
+
+def decode_view_frame(
+    jpeg: bytes, camera_size: tuple[int, int] | None, out_width: int | None
+) -> tuple[np.ndarray, tuple[int, int]] | None:
+    """(BGR frame, the frame's full (W, H)) of a camera JPEG, or None when it does not decode.
+
+    When the output is at most a quarter or half as wide as the camera's frames, the JPEG is
+    decoded at that scale; a frame whose scaled size does not match the camera's is decoded whole.
+    """
+    buf = np.frombuffer(jpeg, np.uint8)
+    if camera_size is not None and out_width is not None:
+        width, height = camera_size
+        for flag, factor in REDUCED_DECODES:
+            if out_width * factor <= width:
+                image = _imdecode(buf, flag)
+                scaled = (-(-height // factor), -(-width // factor))  # libjpeg rounds up
+                if image is not None and image.shape[:2] == scaled:
+                    return image, camera_size
+                break
+    image = _imdecode(buf, cv2.IMREAD_COLOR)
+    if image is None:
+        return None
+    return image, (image.shape[1], image.shape[0])
+
+
+def _imdecode(buf: np.ndarray, flag: int) -> np.ndarray | None:
+    try:
+        return cv2.imdecode(buf, flag)
+    except cv2.error:  # e.g. a damaged header claiming a huge image
+        return None
 
 
 class FrameService:
@@ -50,20 +112,55 @@ class FrameService:
         rec = self.catalog.recording_key(recording_id)
         return f"{ckpt}-{rec}/{row}"
 
-    def maps(self, checkpoint_id: str, recording_id: str, row: int) -> tuple[FrameMaps, bool]:
-        """(maps, cached) of one frame; raises CheckpointError when the LED layouts differ."""
+    def maps(
+        self,
+        checkpoint_id: str,
+        recording_id: str,
+        row: int,
+        stages: Stages | None = None,
+        defer: Defer | None = None,
+    ) -> tuple[FrameMaps, bool]:
+        """(maps, cached) of one frame; raises CheckpointError when the LED layouts differ.
+
+        With `defer`, computed maps go to the memory cache at once and to disk after the response.
+        """
         rec, _ = self.row(recording_id, row)
+        return self._maps(rec, checkpoint_id, recording_id, row, stages or Stages(), defer)
+
+    def _maps(
+        self,
+        rec: Recording,
+        checkpoint_id: str,
+        recording_id: str,
+        row: int,
+        stages: Stages,
+        defer: Defer | None,
+    ) -> tuple[FrameMaps, bool]:
         self.catalog.check_match(checkpoint_id, recording_id)
         key = self._key(checkpoint_id, recording_id, row)
-        hit = self.cache.get(key)
+        with stages.time("cache_read"):
+            hit = self.cache.get(key)
         if hit is not None:
             return hit, True
         model = self.catalog.model(checkpoint_id)
-        maps = model.maps([rec.jpeg(row)])[0]
+        with stages.time("inference"):
+            maps = model.maps([rec.jpeg(row)])[0]
         with self._lock:
             self.inferences += 1
-        self.cache.put(key, maps)
+        with stages.time("cache_write"):
+            if defer is None:
+                self.cache.put(key, maps)
+            else:
+                self.cache.remember(key, maps)
+                defer(self._write_quietly, key, maps)
         return maps, False
+
+    def _write_quietly(self, key: str, maps: FrameMaps) -> None:
+        """A deferred disk write: after the response, a failure can only be logged."""
+        try:
+            self.cache.write(key, maps)
+        except OSError as exc:
+            log.warning("map cache: could not write %s: %s", key, exc)
 
     def maps_many(
         self, checkpoint_id: str, recording_id: str, rows: Sequence[int], batch: int = 16
@@ -102,20 +199,35 @@ class FrameService:
         return ViewOptions(frozenset(overlays), float(opacity), led_index, width)
 
     def render(
-        self, recording_id: str, row: int, checkpoint_id: str | None, options: ViewOptions
+        self,
+        recording_id: str,
+        row: int,
+        checkpoint_id: str | None,
+        options: ViewOptions,
+        stages: Stages | None = None,
+        defer: Defer | None = None,
     ) -> tuple[np.ndarray, str]:
         """(BGR image, cache state "hit" | "miss" | "none") of one frame with its overlays."""
+        stages = stages or Stages()
         rec, index_row = self.row(recording_id, row)
         maps, state = None, "none"
         if options.needs_maps():
             if not checkpoint_id:
                 wanted = sorted(options.overlays & {"p", "psi", "led", "pred"})
                 raise bad_request(f"overlays {', '.join(wanted)} need a checkpoint")
-            maps, cached = self.maps(checkpoint_id, recording_id, row)
+            maps, cached = self._maps(rec, checkpoint_id, recording_id, row, stages, defer)
             state = "hit" if cached else "miss"
-        image = rec.image(row)
+        cam = rec.cameras.get(str(index_row["camera"]))
+        with stages.time("decode"):
+            decoded = decode_view_frame(
+                rec.jpeg(row), (cam.width, cam.height) if cam else None, options.width
+            )
+        if decoded is None:
+            raise RecordingError(f"the image at index row {row} does not decode", rec.path)
         truth = truth_of(index_row, rec.led_names)
-        return render_view(image, maps, truth, options, rec.led_names), state
+        with stages.time("overlay"):
+            image = draw_view(*decoded, maps, truth, options, rec.led_names)
+        return image, state
 
     # --- timeline ---
 

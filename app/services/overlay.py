@@ -80,26 +80,36 @@ def render_view(
 ) -> np.ndarray:
     """The camera frame (H, W, 3 RGB) with the chosen overlays, as a BGR image."""
     height, width = rgb.shape[:2]
+    bgr = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
+    return draw_view(bgr, (width, height), maps, truth, options, led_names)
+
+
+def draw_view(
+    bgr: np.ndarray,
+    frame_size: tuple[int, int],
+    maps: FrameMaps | None,
+    truth: TruthMarks | None,
+    options: ViewOptions,
+    led_names: Sequence[str],
+) -> np.ndarray:
+    """The overlays on a BGR frame decoded at any size (a reduced JPEG decode, say), as a BGR
+    image at the output size; `frame_size` (W, H) is the recording's, which the truth is in.
+
+    Draws into `bgr` itself when it already has the output size.
+    """
+    width, height = frame_size
     out_w = int(options.width or width)
     out_h = max(1, round(height * out_w / width))
-    img = cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)
-    if (out_w, out_h) != (width, height):
+    img = bgr
+    if (img.shape[1], img.shape[0]) != (out_w, out_h):
         img = cv2.resize(img, (out_w, out_h), interpolation=cv2.INTER_LINEAR)
     scale = out_w / width  # recording px -> output px
     ui = max(0.6, out_w / 640.0)  # size of markers and text
     layers = options.overlays
-    opacity = float(np.clip(options.opacity, 0.0, 1.0))
 
     if maps is not None:
         region = _map_region(maps, width, height, scale, out_w, out_h)
-        if "p" in layers:
-            colour = cv2.applyColorMap(_to_u8(maps.p), cv2.COLORMAP_INFERNO)
-            _blend_cells(img, region, colour, np.full(maps.grid, opacity, np.float32))
-        if "psi" in layers:
-            _blend_cells(img, region, _hue_cells(maps.psi_map()), opacity * maps.p)
-        if "led" in layers and 0 <= options.led < maps.led.shape[0]:
-            colour = cv2.applyColorMap(_to_u8(maps.led[options.led]), cv2.COLORMAP_VIRIDIS)
-            _blend_cells(img, region, colour, np.full(maps.grid, opacity, np.float32))
+        _blend_cells(img, region, _map_layers(maps, options))
         if "psi" in layers:
             _hue_legend(img, ui)
         if "led" in layers and 0 <= options.led < len(led_names):
@@ -145,29 +155,94 @@ def _to_u8(values: np.ndarray) -> np.ndarray:
     return np.clip(values * 255.0 + 0.5, 0, 255).astype(np.uint8)
 
 
+@functools.cache
+def colour_table(cmap: int) -> np.ndarray:
+    """(256, 3) BGR of an OpenCV colour map, built once: applyColorMap rebuilds it every call."""
+    table = cv2.applyColorMap(np.arange(256, dtype=np.uint8)[:, None], cmap)[:, 0, :]
+    table.flags.writeable = False
+    return table
+
+
+def colour_cells(values: np.ndarray, cmap: int) -> np.ndarray:
+    """Colours (..., 3 BGR) of values in [0, 1], as cv2.applyColorMap gives them."""
+    return colour_table(cmap)[_to_u8(values)]
+
+
+@functools.cache
+def _hue_table() -> np.ndarray:
+    """(256, 3) BGR of every 8-bit OpenCV hue at full saturation and value.
+
+    Converted as a column: OpenCV's vectorized path for wide rows is off by one here and there.
+    """
+    hsv = np.full((256, 1, 3), 255, np.uint8)
+    hsv[:, 0, 0] = np.arange(256)
+    table = cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)[:, 0]
+    table.flags.writeable = False
+    return table
+
+
 def _hue_cells(psi: np.ndarray) -> np.ndarray:
     """Hue wheel colours (h, w, 3 BGR) of per-cell headings [rad]."""
     hue = (np.degrees(psi) % 360.0) / 2.0  # OpenCV hue is 0..180
-    hsv = np.stack(
-        [hue.astype(np.uint8), np.full_like(hue, 255, np.uint8), np.full_like(hue, 255, np.uint8)],
-        axis=-1,
-    )
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2BGR)
+    return _hue_table()[hue.astype(np.uint8)]
 
 
-def _blend_cells(img: np.ndarray, region: tuple[int, int], colour: np.ndarray, alpha: np.ndarray):
-    """Blend cell colours (h, w, 3) with per-cell alpha (h, w) over the covered region, in place."""
+def _map_layers(maps: FrameMaps, options: ViewOptions) -> list[tuple[np.ndarray, np.ndarray]]:
+    """(colour (h, w, 3) BGR, alpha (h, w)) of the chosen map layers, bottom first."""
+    layers = options.overlays
+    opacity = np.float32(np.clip(options.opacity, 0.0, 1.0))
+    uniform = np.full(maps.grid, opacity, np.float32)
+    out = []
+    if "p" in layers:
+        out.append((colour_cells(maps.p, cv2.COLORMAP_INFERNO), uniform))
+    if "psi" in layers:
+        out.append((_hue_cells(maps.psi_map()), (opacity * maps.p).astype(np.float32)))
+    if "led" in layers and 0 <= options.led < maps.led.shape[0]:
+        out.append((colour_cells(maps.led[options.led], cv2.COLORMAP_VIRIDIS), uniform))
+    return out
+
+
+def _blend_cells(
+    img: np.ndarray, region: tuple[int, int], layers: Sequence[tuple[np.ndarray, np.ndarray]]
+) -> None:
+    """Blend cell layers (colour, alpha), bottom first, over the covered region, in place.
+
+    The layers are composited per cell first (a few hundred values), so the frame gets one
+    multiply by what shows through and one add of the layers' colour.
+    """
     rw, rh = region
-    if rw <= 0 or rh <= 0:
+    if rw <= 0 or rh <= 0 or not layers:
         return
-    big = cv2.resize(colour, (rw, rh), interpolation=cv2.INTER_NEAREST)
+    through = np.ones(layers[0][1].shape + (1,), np.float32)  # share of the frame still seen
+    colour = np.zeros(layers[0][0].shape, np.float32)
+    for cells, alpha in layers:
+        a = alpha[..., None]
+        colour = colour * (1.0 - a) + cells * a
+        through *= 1.0 - a
+    through_u8 = np.repeat(_to_u8(through), 3, axis=2)
+    colour_u8 = np.clip(colour + 0.5, 0, 255).astype(np.uint8)
     part = img[:rh, :rw]
-    if float(alpha.min()) == float(alpha.max()):  # uniform alpha: one fused OpenCV call
-        a = float(alpha.flat[0])
-        cv2.addWeighted(big, a, part, 1.0 - a, 0.0, dst=part)
-        return
-    a = cv2.resize(alpha.astype(np.float32), (rw, rh), interpolation=cv2.INTER_NEAREST)
-    part[:] = cv2.blendLinear(big, part, a, 1.0 - a)
+    cv2.multiply(part, nearest_resize(through_u8, rw, rh), dst=part, scale=1.0 / 255.0)
+    cv2.add(part, nearest_resize(colour_u8, rw, rh), dst=part)
+
+
+def nearest_resize(cells: np.ndarray, width: int, height: int) -> np.ndarray:
+    """cv2.resize(cells, (width, height), interpolation=INTER_NEAREST), pixel for pixel.
+
+    Resizes the few rows across, then copies rows: OpenCV's nearest resize of 3 channels is
+    several times slower than that.
+    """
+    rows = cv2.resize(cells, (width, cells.shape[0]), interpolation=cv2.INTER_NEAREST)
+    return rows[_nearest_rows(cells.shape[0], height)]
+
+
+@functools.lru_cache(maxsize=64)
+def _nearest_rows(n: int, height: int) -> np.ndarray:
+    """The source row cv2.resize's INTER_NEAREST takes for each of `height` rows from `n`."""
+    rows = np.arange(n, dtype=np.int32)[:, None]
+    picked = cv2.resize(rows, (1, height), interpolation=cv2.INTER_NEAREST)[:, 0]
+    picked.flags.writeable = False
+    return picked
 
 
 def _hue_legend(img: np.ndarray, ui: float) -> None:
@@ -180,7 +255,7 @@ def _hue_legend(img: np.ndarray, ui: float) -> None:
         return
     _translucent_box(img, x0, y0, x0 + pw, y0 + ph, 0.6)
     part = img[y0 : y0 + ph, x0 : x0 + pw]
-    part[mask] = patch[mask]
+    cv2.copyTo(patch, mask, dst=part)  # fancy indexing with a bool mask is 30x slower
 
 
 @functools.lru_cache(maxsize=8)
@@ -200,7 +275,7 @@ def _hue_legend_patch(ui: float) -> tuple[np.ndarray, np.ndarray]:
         x = int(cx + dx * (r - 0.5 * thickness) * 0.45)
         y = int(cy + dy * (r - 0.5 * thickness) * 0.45)
         _text(patch, label, x - int(3 * ui), y + int(4 * ui), 0.34 * ui, TEXT_BGR)
-    mask = patch.max(axis=2) > 40
+    mask = (patch.max(axis=2) > 40).astype(np.uint8)
     return patch, mask
 
 
@@ -209,8 +284,9 @@ def _colour_bar(img: np.ndarray, ui: float, label: str, cmap: int) -> None:
     w, h = int(110 * ui), max(6, int(8 * ui))
     x0, y0 = int(10 * ui), img.shape[0] - int(12 * ui) - h
     _translucent_box(img, x0 - 6, y0 - int(16 * ui), x0 + w + 6, y0 + h + int(14 * ui), 0.6)
-    ramp = cv2.applyColorMap(np.linspace(0, 255, w).astype(np.uint8)[None, :], cmap)
-    img[y0 : y0 + h, x0 : x0 + w] = np.repeat(ramp, h, axis=0)
+    ramp = colour_table(cmap)[np.linspace(0, 255, w).astype(np.uint8)]
+    bar = img[y0 : y0 + h, x0 : x0 + w]  # cut off by the border of a very narrow frame
+    bar[:] = ramp[None, : bar.shape[1]]
     _text(img, label, x0, y0 - int(4 * ui), 0.36 * ui, TEXT_BGR)
     _text(img, "0", x0, y0 + h + int(11 * ui), 0.32 * ui, TEXT_BGR)
     _text(img, "1", x0 + w - int(6 * ui), y0 + h + int(11 * ui), 0.32 * ui, TEXT_BGR)
@@ -318,7 +394,16 @@ def _translucent_box(img: np.ndarray, x0: int, y0: int, x1: int, y1: int, alpha:
     if x1 <= x0 or y1 <= y0:
         return
     part = img[y0:y1, x0:x1]
-    cv2.addWeighted(part, 1.0 - alpha, np.full_like(part, PANEL_BGR), alpha, 0.0, dst=part)
+    cv2.addWeighted(part, 1.0 - alpha, _panel_fill(part.shape), alpha, 0.0, dst=part)
+
+
+@functools.lru_cache(maxsize=16)
+def _panel_fill(shape: tuple[int, ...]) -> np.ndarray:
+    """A box of the panel colour; the boxes' sizes repeat from frame to frame."""
+    fill = np.empty(shape, np.uint8)
+    fill[:] = PANEL_BGR
+    fill.flags.writeable = False
+    return fill
 
 
 def _text(img: np.ndarray, text: str, x: int, y: int, size: float, colour) -> None:
