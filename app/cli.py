@@ -9,7 +9,7 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import Annotated, Any, Literal
 
 import tyro
 
@@ -28,6 +28,7 @@ def serve(
     cache_mb: float = 512.0,
     jobs: bool = True,
     max_jobs: int = 1,
+    backend: Literal["auto", "torch", "compiled", "onnxruntime"] = "auto",
 ) -> None:
     """Serve the dashboard: belief maps, 3D scene and per-sample errors in the browser.
 
@@ -43,6 +44,7 @@ def serve(
         cache_mb: Bound of the on-disk cache of computed maps (RUNS/.cache/maps) [MiB].
         jobs: Launch training and evaluation jobs from the page (RUNS/ledpretext.sqlite).
         max_jobs: Jobs that run at once, each its own process.
+        backend: Inference backend; "auto" takes the fastest that agrees with eager PyTorch.
     """
     from app.main import serve as run_server
     from app.settings import Settings
@@ -61,6 +63,7 @@ def serve(
             cache_max_mb=cache_mb,
             jobs=jobs,
             max_jobs=max_jobs,
+            inference_backend=backend,
         )
     )
 

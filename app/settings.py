@@ -14,6 +14,7 @@ import re
 import secrets
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 from ledpretext.errors import ConfigError
 
@@ -33,7 +34,11 @@ class Settings:
     cache_max_mb: float = 512.0  # bound of the on-disk map cache; least recently used go first
     memory_cache_items: int = 256  # maps kept in memory as well (hot frames during playback)
     device: str = "cpu"  # torch device for inference
-    torch_threads: int = 1  # torch CPU threads for inference (one request at a time per model)
+    # torch CPU threads for inference (one request at a time per model): one, as
+    # benchmarks/bench_inference.py measures a second thread slowing a request down here
+    torch_threads: int = 1
+    # Inference backend (ledpretext.predictor): "auto" takes the fastest that agrees with torch.
+    inference_backend: Literal["auto", "torch", "compiled", "onnxruntime"] = "auto"
     max_jobs: int = 1  # training / evaluation jobs that run at once (each is its own process)
     job_cancel_grace_s: float = 15.0  # a cancelled job gets SIGTERM, then SIGKILL after this
     jobs: bool = True  # launch jobs from the page (needs a writable runs folder)

@@ -38,7 +38,12 @@ class Services:
 
 
 def build_services(settings: Settings, start_scene: bool = True) -> Services:
-    catalog = Catalog(settings.data_dir, settings.runs_dir, device=settings.device)
+    catalog = Catalog(
+        settings.data_dir,
+        settings.runs_dir,
+        device=settings.device,
+        backend=settings.inference_backend,
+    )
     cache = MapCache(
         settings.maps_cache_dir,
         max_bytes=int(settings.cache_max_mb * 1024 * 1024),

@@ -195,7 +195,15 @@ def _torch_backend(model: LedFCN, cache: Path | None, threads: int) -> Forward:
     return lambda image: fields(image)
 
 
+# Each (network, batch size) is a compiled graph of the one `_Fields.forward`; past dynamo's
+# default of 8 it would silently run eager (a dashboard with three checkpoints gets there).
+COMPILED_GRAPHS = 64
+
+
 def _compiled_backend(model: LedFCN, cache: Path | None, threads: int) -> Forward:
+    import torch._dynamo.config as dynamo_config
+
+    dynamo_config.recompile_limit = max(dynamo_config.recompile_limit, COMPILED_GRAPHS)
     # Freezing folds BatchNorm into the convolutions and prepacks weights for oneDNN.
     compiled = torch.compile(_Fields(model).eval(), options={"freezing": True})
     return lambda image: compiled(image.contiguous(memory_format=torch.channels_last))

@@ -213,3 +213,16 @@ def test_frame_reports_its_stages_and_writes_new_maps_to_disk(site: Site, tmp_pa
         assert image.shape == (36, 64, 3)  # decoded at half size (80x45), then resized
         plain = c.get("/api/frame", params={"recording": site.recording, "row": 7})
         assert set(server_timing(plain)) == {"decode", "overlay", "encode"}
+
+
+def test_the_served_backend_is_the_one_the_settings_name(site: Site, tmp_path: Path) -> None:
+    settings = Settings(
+        data_dir=site.data, runs_dir=site.runs, viser_port=None, cache_dir=tmp_path / "cache",
+        inference_backend="torch",
+    )  # fmt: skip
+    with TestClient(create_app(settings), base_url="http://127.0.0.1") as c:
+        query = {"recording": site.recording, "row": 3, "checkpoint": site.checkpoint,
+                 "overlays": "p"}  # fmt: skip
+        assert c.get("/api/frame", params=query).status_code == 200
+        model = c.app.state.services.catalog.model(site.checkpoint)
+        assert model.backend == "torch" and model.checks == []

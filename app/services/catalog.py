@@ -20,6 +20,7 @@ from app.paths import PathRefused, id_of, list_ids, resolve_id
 from app.services.cache import file_key
 from app.services.inference import LoadedModel, load
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
+from ledpretext.predictor import Backend
 from ledpretext.recording import Recording
 
 RECORDING_SUFFIX = ".mcap"
@@ -46,10 +47,18 @@ class EvalRef:
 
 
 class Catalog:
-    def __init__(self, data_dir: Path, runs_dir: Path, device: str = "cpu", max_open: int = 8):
+    def __init__(
+        self,
+        data_dir: Path,
+        runs_dir: Path,
+        device: str = "cpu",
+        max_open: int = 8,
+        backend: Backend = "auto",
+    ):
         self.data_dir = Path(data_dir).resolve()
         self.runs_dir = Path(runs_dir).resolve()
         self.device = device
+        self.backend = backend
         self.max_open = max_open
         self._lock = threading.RLock()
         self._recordings: OrderedDict[Path, tuple[str, Recording]] = OrderedDict()
@@ -130,7 +139,7 @@ class Catalog:
             if hit is not None and hit[0] == key:
                 self._models.move_to_end(path)
                 return hit[1]
-        loaded = load(path, self.device)
+        loaded = load(path, self.device, self.backend)
         with self._lock:
             self._models[path] = (key, loaded)
             while len(self._models) > self.max_open:
