@@ -122,6 +122,7 @@ def evaluate(config: EvalConfig) -> dict:
         "loss": ckpt.config.get("loss", {}).get("kind", "?"),
         "recordings": [str(p) for p in paths],
         "flip_tta": config.flip_tta,
+        "inference": predictor.describe(),  # which backend, and what its self-check measured
     }
     folder = config.split + ("_flip" if config.flip_tta else "")
     out_dir = Path(config.out_dir or Path(config.checkpoint).parent / "eval" / folder)

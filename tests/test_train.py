@@ -115,6 +115,7 @@ def test_evaluate_writes_per_sample_table_and_summary(
     )
     table = pd.read_parquet(trained_run / "eval" / "test" / "per_sample.parquet")
     assert len(table) > 0 and table["visible"].any()
+    assert summary["inference"].startswith("backend ")  # what auto chose, and why
     for column in ("row", "u_true", "u_pred", "psi_true", "psi_pred", "E_uv", "E_psi",
                    "led_bf_prob", "presence"):  # fmt: skip
         assert column in table
