@@ -335,6 +335,8 @@ def jpeg_size(jpeg: bytes) -> tuple[int, int] | None:
             i += 2
             continue
         length = int.from_bytes(jpeg[i + 2 : i + 4], "big")
+        if length < 2:  # a damaged segment: its length counts its own two bytes
+            return None
         # SOF0-SOF15 carry the size, except DHT (C4), JPG (C8) and DAC (CC)
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
             if i + 9 > n:

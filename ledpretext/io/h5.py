@@ -22,6 +22,7 @@ from tqdm import tqdm
 
 from ledpretext import geometry
 from ledpretext.errors import SourceError
+from ledpretext.fsio import atomic_output, check_output_folder, refuse_input_as_output
 from ledpretext.robots import (
     PAPER_LEDS,
     ROBOMASTER_CAMERA,
@@ -166,19 +167,32 @@ class _Dataset:
 
 
 def import_h5(source: Path, out: Path, config: H5ImportConfig | None = None) -> H5ImportReport:
-    """Write the recording `out` from one HDF5 file of the authors' layout; report agreement."""
+    """Write the recording `out` from one HDF5 file of the authors' layout; report agreement.
+
+    `out` appears only when the import succeeds (written through a temporary file); an `out`
+    that is one of the inputs, or whose folder does not exist, is refused before reading.
+    """
     import h5py
 
     config = config or H5ImportConfig()
     source, out = Path(source), Path(out)
     if not 1 <= config.jpeg_quality <= 100:
         raise SourceError(f"jpeg_quality must be 1..100, got {config.jpeg_quality}")
+    if not source.is_file():
+        what = "a folder" if source.is_dir() else "no such file"
+        raise SourceError(f"{what}, not an HDF5 file of the authors' layout", source)
+    inputs = [source, *([config.intrinsics] if config.intrinsics else [])]
+    refuse_input_as_output(inputs, out, "out")
+    check_output_folder(out, "out")
     try:
         file = h5py.File(source, "r")
     except (OSError, ValueError) as exc:
-        raise SourceError(f"not a readable HDF5 file ({exc})", source) from None
+        raise SourceError(f"not a readable HDF5 file ({_one_line(exc)})", source) from None
     with file:
-        data = _read_dataset(file, source, config)
+        try:
+            data = _read_dataset(file, source, config)
+        except _H5_ERRORS as exc:
+            raise SourceError(f"damaged HDF5 content: {_one_line(exc)}", source) from None
         cam = _intrinsics(config, data.image_shape, source)
         convention, T_cam = _camera_world_poses(data, cam, config.camera_pose, source)
         mounts = {rid: _fit_mount(data, rid, T_cam[rid]) for rid in data.robots}
@@ -206,36 +220,89 @@ def import_h5(source: Path, out: Path, config: H5ImportConfig | None = None) -> 
 # --- reading and checking the layout ---
 
 
+# What h5py raises on a damaged file (bad B-tree, symbol table or heap): the HDF5 library's
+# errors as OSError, RuntimeError, KeyError or ValueError, depending on where it noticed.
+_H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line: HDF5's span several (file, errno, buffer, offset)."""
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def _dataset(file: Any, key: str, source: Path) -> Any:
+    """The dataset `key`, checked to be numeric with a sample axis (a group or a string array
+    in its place is a malformed file, not a crash)."""
+    import h5py
+
+    item = file[key]
+    if not isinstance(item, h5py.Dataset):
+        raise SourceError(f"{key!r} is a {type(item).__name__}, not a dataset", source)
+    if item.ndim < 1 or item.dtype.kind not in "biuf":
+        raise SourceError(
+            f"{key!r} must be a numeric array of samples, got shape {item.shape} of {item.dtype}",
+            source,
+        )
+    return item
+
+
+def _numbers(file: Any, key: str, source: Path) -> np.ndarray:
+    """All of dataset `key` as an array (of its own dtype); h5py's read errors name the key."""
+    dataset = _dataset(file, key, source)
+    try:
+        return np.asarray(dataset[()])
+    except _H5_ERRORS as exc:  # a damaged or unreadable block
+        raise SourceError(f"cannot read {key!r}: {_one_line(exc)}", source) from None
+
+
 def _read_dataset(file: Any, source: Path, config: H5ImportConfig) -> _Dataset:
     robots = _robot_ids(file, source)
     _check_keys(file, source, robots, config.leds)
-    n = int(file["robot_id"].shape[0])
+    n = int(_dataset(file, "robot_id", source).shape[0])
+    if n == 0:
+        raise SourceError("the file holds no samples ('robot_id' is empty)", source)
     for key in ("image", "timestamp"):
-        if file[key].shape[0] != n:
+        if _dataset(file, key, source).shape[0] != n:
             raise SourceError(
                 f"{key!r} has {file[key].shape[0]} samples but 'robot_id' has {n}", source
             )
+    if file["timestamp"].size != n:
+        raise SourceError(
+            f"'timestamp' must hold one time per sample, got shape {file['timestamp'].shape}",
+            source,
+        )
     image_shape = tuple(file["image"].shape[1:])
-    if len(image_shape) != 3 or image_shape[2] != 3:
-        raise SourceError(f"'image' must be (N, H, W, 3) RGB, got shape {file['image'].shape}")
-    t_all = _times_ns(np.asarray(file["timestamp"][:]), config.timestamp_unit, source)
+    if len(image_shape) != 3 or image_shape[2] != 3 or min(image_shape) < 1:
+        raise SourceError(
+            f"'image' must be (N, H, W, 3) RGB, got shape {file['image'].shape}", source
+        )
+    t_all = _times_ns(_numbers(file, "timestamp", source), config.timestamp_unit, source)
     order = np.argsort(t_all, kind="stable")
     if config.limit > 0:
         order = order[: config.limit]
-    camera = np.array([_robot_name(x, robots, source) for x in np.asarray(file["robot_id"][:])])
+    ids = _numbers(file, "robot_id", source).reshape(n, -1)
+    if ids.shape[1] != 1:
+        raise SourceError(f"'robot_id' must hold one id per sample, got shape {ids.shape}", source)
+    camera = np.array([_robot_name(x, robots, source) for x in ids[:, 0]])
 
-    def rows(key: str, width: int | None = None) -> np.ndarray:
-        values = np.asarray(file[key][:], dtype=np.float64)
-        values = values.reshape(len(values), -1)
+    def rows(key: str, width: int | None = None, finite: bool = False) -> np.ndarray:
+        values = _numbers(file, key, source).astype(np.float64)
+        values = values.reshape(n, -1) if len(values) == n else values
         if len(values) != n or (width is not None and values.shape[1] != width):
             want = f"({n}, {width})" if width else f"({n}, ...)"
             raise SourceError(f"{key!r} has shape {file[key].shape}, expected {want}", source)
-        return values[order]
+        values = values[order]
+        if finite and not np.all(np.isfinite(values)):
+            bad = int(order[np.nonzero(~np.all(np.isfinite(values), axis=1))[0][0]])
+            raise SourceError(f"{key!r} sample {bad} has a value that is not finite", source)
+        return values
 
     positions, quats, camera_poses, leds = {}, {}, {}, {}
     for rid in robots:
-        positions[rid], quats[rid] = _base_poses(rows(f"{rid}_pose"), f"{rid}_pose", source)
-        camera_poses[rid] = rows(f"{rid}_camera_pose", 7)
+        # a pose that is NaN or inf has no mount, projection or interpolation: refuse it here
+        key = f"{rid}_pose"
+        positions[rid], quats[rid] = _base_poses(rows(key, finite=True), key, source)
+        camera_poses[rid] = rows(f"{rid}_camera_pose", 7, finite=True)
         leds[rid] = np.concatenate([rows(f"{rid}_led_{name}", 1) for name in config.leds], 1) > 0.5
     proj, pose_rel = {}, {}
     for a in robots:
@@ -265,9 +332,13 @@ def _robot_ids(file: Any, source: Path) -> list[str]:
             "no root attribute 'RIDs' (the robot ids, e.g. RM2, RM6): not the authors' layout",
             source,
         )
-    rids = [x.decode() if isinstance(x, bytes) else str(x) for x in np.ravel(file.attrs["RIDs"])]
-    bad = [r for r in rids if not (r.startswith("RM") and r[2:].isdigit())]
-    if bad or len(rids) < 2:
+    try:
+        values = np.ravel(file.attrs["RIDs"])
+        rids = [x.decode() if isinstance(x, bytes) else str(x) for x in values]
+    except (OSError, TypeError, ValueError) as exc:  # an attribute type h5py cannot read
+        raise SourceError(f"cannot read the attribute 'RIDs': {_one_line(exc)}", source) from None
+    bad = [r for r in rids if not (r.startswith("RM") and r[2:].isascii() and r[2:].isdigit())]
+    if bad or len(set(rids)) < 2:
         raise SourceError(f"attribute 'RIDs' must list two or more ids RM<k>, got {rids}", source)
     return sorted(set(rids), key=lambda r: int(r[2:]))
 
@@ -277,7 +348,7 @@ def _check_keys(file: Any, source: Path, robots: Sequence[str], leds: Sequence[s
     required = ["image", "timestamp", "robot_id"]
     for rid in robots:
         required += [f"{rid}_pose", f"{rid}_camera_pose", *(f"{rid}_led_{n}" for n in leds)]
-    camera_ids = set(np.unique(np.asarray(file["robot_id"][:]))) if "robot_id" in file else set()
+    camera_ids = set(np.unique(_numbers(file, "robot_id", source))) if "robot_id" in file else set()
     for a in robots:
         if int(a[2:]) in camera_ids:
             required += [f"{a}_proj_uvz_{b}" for b in robots if b != a]
@@ -294,6 +365,8 @@ def _check_keys(file: Any, source: Path, robots: Sequence[str], leds: Sequence[s
 
 
 def _robot_name(value: Any, robots: Sequence[str], source: Path) -> str:
+    if not np.isfinite(value) or value != int(value):
+        raise SourceError(f"robot_id {value!r} is not an integer robot id", source)
     name = f"RM{int(value)}"
     if name not in robots:
         raise SourceError(f"robot_id {int(value)} is not one of RIDs {list(robots)}", source)
@@ -311,13 +384,14 @@ def _times_ns(values: np.ndarray, unit: TimeUnit, source: Path) -> np.ndarray:
         else:
             top = float(np.max(np.abs(values))) if len(values) else 0.0
             unit = "ns" if top > 1e17 else "us" if top > 1e14 else "ms" if top > 1e11 else "s"
-    if values.dtype.kind in "iu" and unit == "ns":
-        t = values.astype(np.int64)
-    else:
-        t = np.round(values.astype(np.float64) * _NS_PER[unit]).astype(np.int64)
-    if len(t) and t.min() < 0:
+    scaled = values.astype(np.float64) * _NS_PER[unit]
+    if len(scaled) and scaled.min() < 0:
         raise SourceError("'timestamp' has negative times; a recording needs times >= 0", source)
-    return t
+    if len(scaled) and scaled.max() >= 2.0**63:  # past int64 nanoseconds: the cast would wrap
+        raise SourceError(f"'timestamp' has times too large for {unit} ({values.max()})", source)
+    if values.dtype.kind in "iu" and unit == "ns":
+        return values.astype(np.int64)
+    return np.round(scaled).astype(np.int64)
 
 
 def _base_poses(values: np.ndarray, key: str, source: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -531,7 +605,13 @@ def _write(
     skipped = 0
     metadata = {"source": "ledpretext.io.h5", "source_file": Path(str(file.filename)).name}
     bar = tqdm(total=len(data.t_ns), desc="import h5", unit="frame", disable=not config.progress)
-    with RecordingWriter(out, robots, cameras, metadata=metadata) as writer:
+    # a temporary file until the last frame: a failure leaves no recording that looks whole;
+    # the bar closes on the way out, before the CLI prints the error as the last line
+    with (
+        bar,
+        atomic_output(out, make_parents=False) as partial,
+        RecordingWriter(partial, robots, cameras, metadata=metadata) as writer,
+    ):
         for start, images in _image_batches(file, data.order, config.batch):
             for k, rgb in enumerate(images):
                 i = start + k
@@ -556,7 +636,6 @@ def _write(
                         writer.write_label(
                             cam_id, t, peer, u, v, z, source=f"h5:{cam_id}_proj_uvz_{peer}"
                         )
-    bar.close()
     return skipped
 
 
@@ -564,20 +643,27 @@ def _image_batches(
     file: Any, order: np.ndarray, batch: int
 ) -> Iterator[tuple[int, list[np.ndarray]]]:
     """Images in time order, read `batch` at a time (h5py reads increasing indices only)."""
-    dataset = file["image"]
     for start in range(0, len(order), max(1, batch)):
-        wanted = order[start : start + batch]
+        yield start, _read_images(file, order[start : start + batch])
+
+
+def _read_images(file: Any, wanted: np.ndarray) -> list[np.ndarray]:
+    dataset = file["image"]
+    try:
         if len(wanted) and np.all(np.diff(wanted) == 1):
-            block = dataset[int(wanted[0]) : int(wanted[-1]) + 1]
-            yield start, list(block)
-            continue
+            return list(dataset[int(wanted[0]) : int(wanted[-1]) + 1])
         sorted_idx = np.unique(wanted)
         block = dataset[sorted_idx.tolist()]
-        position = {int(j): k for k, j in enumerate(sorted_idx)}
-        yield start, [block[position[int(j)]] for j in wanted]
+    except _H5_ERRORS as exc:
+        # a damaged block of the source, not an output error of the recording being written
+        raise SourceError(f"cannot read 'image': {_one_line(exc)}", Path(file.filename)) from None
+    position = {int(j): k for k, j in enumerate(sorted_idx)}
+    return [block[position[int(j)]] for j in wanted]
 
 
 def _jpeg(rgb: np.ndarray, quality: int) -> bytes:
+    if rgb.dtype.kind == "f":  # 0..255 as floats; NaN or out of range would wrap in the cast
+        rgb = np.clip(np.nan_to_num(rgb), 0, 255)
     image = np.ascontiguousarray(np.asarray(rgb, dtype=np.uint8)[:, :, ::-1])
     ok, data = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:

@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from ledpretext.errors import ConfigError
+from ledpretext.fsio import check_output_folder, refuse_input_as_output, write_bytes
 from ledpretext.recording import Recording
 
 if TYPE_CHECKING:  # torch loads only when a checkpoint is exported
@@ -66,25 +67,45 @@ def arrow_direction(psi: float) -> tuple[float, float]:
 def export_rerun(
     recording: Path, out: Path, config: RerunExportConfig | None = None
 ) -> RerunExportSummary:
-    """Write `out` (.rrd) from `recording`; RecordingError/CheckpointError for bad inputs."""
-    import rerun as rr
+    """Write `out` (.rrd) from `recording`; RecordingError/CheckpointError for bad inputs.
 
+    `out` appears only when the export succeeds (written through a temporary file); an `out`
+    that is one of the inputs, or whose folder does not exist, is refused before reading.
+    """
     config = config or RerunExportConfig()
     if config.every < 1:
         raise ConfigError(f"must be >= 1, got {config.every}", field="every")
     if config.batch < 1:
         raise ConfigError(f"must be >= 1, got {config.batch}", field="batch")
+    inputs = [recording, *([config.checkpoint] if config.checkpoint else [])]
+    refuse_input_as_output(inputs, out, "out")
+    check_output_folder(out, "out")
     with Recording.open(recording) as rec:
         predictor = None if config.checkpoint is None else _predictor(config, rec)
-        stream = rr.RecordingStream("ledpretext", recording_id=f"ledpretext:{Path(recording).name}")
-        stream.save(out)
-        frames = _selected_frames(rec.index, config)
-        n = 0
-        from tqdm import tqdm
+        n, rrd = _export_frames(rec, config, predictor)
+    write_bytes(out, rrd)  # through a temporary file: a full disk leaves no .rrd behind
+    return RerunExportSummary(Path(out), n, predictor is not None)
 
-        bar = tqdm(
-            total=len(frames), desc="export rerun", unit="frame", disable=not config.progress
-        )
+
+def _export_frames(
+    rec: Recording, config: RerunExportConfig, predictor: Predictor | None
+) -> tuple[int, bytes]:
+    """The selected frames as RRD bytes, and how many.
+
+    The bytes come back to Python and are written by the caller rather than by rerun's own file
+    sink, whose writer thread reports a full disk only as log lines and a RuntimeError. They are
+    read once, at the end: each read of rerun's binary stream ends with its own RRD footer, and
+    a file of several is refused by `rerun rrd verify`. The export is held in memory until then.
+    """
+    import rerun as rr
+    from tqdm import tqdm
+
+    stream = rr.RecordingStream("ledpretext", recording_id=f"ledpretext:{rec.path.name}")
+    sink = stream.binary_stream()
+    frames = _selected_frames(rec.index, config)
+    n = 0
+    bar = tqdm(total=len(frames), desc="export rerun", unit="frame", disable=not config.progress)
+    try:
         for batch in _chunks(frames, config.batch):
             jpegs = [rec.jpeg(int(rows.iloc[0]["row"])) for rows in batch]
             maps = predictor.maps(jpegs) if predictor else [None] * len(batch)
@@ -92,10 +113,12 @@ def export_rerun(
                 _log_frame(stream, rec, rows, jpeg, frame_maps, predictor)
                 n += 1
                 bar.update()
-        bar.close()
         stream.flush()
+        rrd = sink.read() or b""
+    finally:
+        bar.close()
         stream.disconnect()
-    return RerunExportSummary(Path(out), n, predictor is not None)
+    return n, rrd
 
 
 def _selected_frames(index: pd.DataFrame, config: RerunExportConfig) -> list[pd.DataFrame]:
@@ -161,7 +184,8 @@ def _log_frame(
                 rr.Arrows2D(origins=point, vectors=[[dx * arrow, dy * arrow]], colors=[TRUTH_RGB]),
             )
         else:  # a frame without the peer: nothing of an earlier frame may linger
-            stream.log(truth, rr.Clear(recursive=True))
+            stream.log(truth, rr.Clear(recursive=False))  # rerun deprecates recursive clears
+            stream.log(f"{truth}/heading", rr.Clear(recursive=False))
         for name in rec.led_names:
             if row[f"led_{name}"] >= 0:  # -1: no LED message yet
                 stream.log(f"leds/{cam_id}/{peer}/{name}", rr.Scalars(float(row[f"led_{name}"])))

@@ -8,6 +8,7 @@ the writer in time order, with the poses and LED states merged in between.
 
 from __future__ import annotations
 
+import math
 import re
 import tomllib
 from collections.abc import Iterator, Mapping, Sequence
@@ -19,7 +20,9 @@ import cv2
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from ledpretext.data import jpeg_size
 from ledpretext.errors import SourceError
+from ledpretext.fsio import atomic_output, check_output_folder, refuse_input_as_output
 from ledpretext.robots import (
     CameraIntrinsics,
     CameraMount,
@@ -105,12 +108,19 @@ def load_topic_map(path: Path) -> TopicMap:
     """Parse and check a topic map; SourceError names the file and the key at fault."""
     path = Path(path)
     try:
-        data = tomllib.loads(path.read_text())
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
     except OSError as exc:
         raise SourceError(f"cannot read the topic map: {exc.strerror}", path) from None
+    except UnicodeDecodeError:
+        raise SourceError("not a text file (a topic map is UTF-8 TOML)", path) from None
     except tomllib.TOMLDecodeError as exc:
-        raise SourceError(f"not valid TOML: {exc}", path) from None
+        raise SourceError(f"not valid TOML: {_one_line(exc)}", path) from None
     return parse_topic_map(data, path)
+
+
+def _one_line(exc: BaseException) -> str:
+    """An exception's message on one line: rosbags, YAML and HDF5 messages span several."""
+    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def parse_topic_map(data: Mapping[str, Any], path: Path | None = None) -> TopicMap:
@@ -125,23 +135,38 @@ def parse_topic_map(data: Mapping[str, Any], path: Path | None = None) -> TopicM
     if not isinstance(robots_table, Mapping) or len(robots_table) < 2:
         raise fail("needs a [robots.<id>] table for each of two or more robots")
     time = data.get("time", "header")
-    if time not in ("header", "log"):
+    if not isinstance(time, str) or time not in ("header", "log"):
         raise fail(f"time must be 'header' or 'log', got {time!r}")
     base = path.parent if path else Path()
-    types = tuple((str(k), base / str(v)) for k, v in dict(data.get("types", {})).items())
+    types_table = data.get("types", {})
+    if not isinstance(types_table, Mapping):
+        raise fail("types must be a table of message type = path to its .msg file")
+    types = tuple((str(k), base / _text(v, f"types.{k}", fail)) for k, v in types_table.items())
     robots = tuple(_robot_map(str(rid), entry, base, fail) for rid, entry in robots_table.items())
     quality = data.get("jpeg_quality", 95)
-    if not isinstance(quality, int) or not 1 <= quality <= 100:
+    # bool is an int subclass: `jpeg_quality = true` must not pass as 1
+    if isinstance(quality, bool) or not isinstance(quality, int) or not 1 <= quality <= 100:
         raise fail(f"jpeg_quality must be an integer 1..100, got {quality!r}")
     return TopicMap(
         robots=robots,
         time=time,
-        world_frame=str(data.get("world_frame", "world")),
-        tf_static_topic=str(data.get("tf_static_topic", "/tf_static")),
+        world_frame=_text(data.get("world_frame", "world"), "world_frame", fail),
+        tf_static_topic=_text(data.get("tf_static_topic", "/tf_static"), "tf_static_topic", fail),
         jpeg_quality=quality,
         types=types,
         path=path,
     )
+
+
+def _text(value: Any, key: str, fail: Any) -> str:
+    """A topic, frame or file name of the map: a non-empty string without NUL characters."""
+    if not isinstance(value, str) or not value or "\0" in value:
+        raise fail(f"{key} must be a non-empty string, got {value!r}")
+    return value
+
+
+def _optional_text(value: Any, key: str, fail: Any) -> str | None:
+    return None if value is None else _text(value, key, fail)
 
 
 def _robot_map(rid: str, entry: Any, base: Path, fail: Any) -> RobotMap:
@@ -171,12 +196,14 @@ def _robot_map(rid: str, entry: Any, base: Path, fail: Any) -> RobotMap:
     description = _description(rid, entry, base, where, fail)
     pose = entry["pose"]
     if isinstance(pose, str):
-        pose_source = PoseSource(pose)
+        pose_source = PoseSource(_text(pose, f"{where} pose", fail))
     elif isinstance(pose, Mapping) and "topic" in pose:
         pose_source = PoseSource(
-            str(pose["topic"]),
-            child_frame=pose.get("child_frame"),
-            parent_frame=pose.get("parent_frame"),
+            _text(pose["topic"], f"{where} pose.topic", fail),
+            child_frame=_optional_text(pose.get("child_frame"), f"{where} pose.child_frame", fail),
+            parent_frame=_optional_text(
+                pose.get("parent_frame"), f"{where} pose.parent_frame", fail
+            ),
         )
     else:
         raise fail(f"{where} pose must be a topic or {{ topic = ..., child_frame = ... }}")
@@ -200,12 +227,12 @@ def _robot_map(rid: str, entry: Any, base: Path, fail: Any) -> RobotMap:
     return RobotMap(
         robot_id=rid,
         description=description,
-        image=str(entry["image"]),
-        camera_info=str(entry["camera_info"]),
+        image=_text(entry["image"], f"{where} image", fail),
+        camera_info=_text(entry["camera_info"], f"{where} camera_info", fail),
         pose=pose_source,
         leds=_led_source(entry["led"], description, where, fail),
-        base_frame=entry.get("base_frame"),
-        camera_frame=entry.get("camera_frame"),
+        base_frame=_optional_text(entry.get("base_frame"), f"{where} base_frame", fail),
+        camera_frame=_optional_text(entry.get("camera_frame"), f"{where} camera_frame", fail),
         camera_mount=camera_mount,
     )
 
@@ -214,19 +241,26 @@ def _description(
     rid: str, entry: Mapping[str, Any], base: Path, where: str, fail: Any
 ) -> RobotDescription:
     if "description" in entry:
-        file = base / str(entry["description"])
+        file = base / _text(entry["description"], f"{where} description", fail)
         try:
-            robot = RobotDescription.from_json(file.read_text())
+            robot = RobotDescription.from_json(file.read_text(encoding="utf-8"))
         except OSError as exc:
             raise fail(f"{where} description {file}: {exc.strerror}") from None
-        except DescriptionError as exc:
-            raise fail(f"{where} description {file}: {exc}") from None
+        except UnicodeDecodeError:
+            raise fail(f"{where} description {file}: not a text file (JSON expected)") from None
+        except (DescriptionError, KeyError, TypeError, ValueError) as exc:
+            # from_dict reads the JSON's fields as they come: a wrong type is a bad description
+            raise fail(f"{where} description {file}: {_one_line(exc)}") from None
         return replace(robot, robot_id=rid)
     model = entry.get("model", "robomaster_s1")
-    if model not in MODELS:
+    if not isinstance(model, str) or model not in MODELS:
         raise fail(f"{where} model {model!r} is not one of {', '.join(MODELS)}")
+    leds = entry.get("leds")
+    if leds is not None and (
+        not isinstance(leds, list) or not all(isinstance(x, str) for x in leds)
+    ):
+        raise fail(f"{where} leds must be a list of LED names, got {leds!r}")
     try:
-        leds = entry.get("leds")
         return MODELS[model](rid) if leds is None else MODELS[model](rid, leds=tuple(leds))
     except DescriptionError as exc:
         raise fail(f"{where} {exc}") from None
@@ -236,24 +270,33 @@ def _led_source(value: Any, robot: RobotDescription, where: str, fail: Any) -> L
     if not isinstance(value, Mapping) or "topic" not in value:
         raise fail(f"{where} led must be {{ topic = ..., field = ..., names = [...] }}")
     names = robot.led_names
+    topic = _text(value["topic"], f"{where} led.topic", fail)
     if "fields" in value:
-        fields = tuple((str(k), str(v)) for k, v in dict(value["fields"]).items())
+        if not isinstance(value["fields"], Mapping):
+            raise fail(f"{where} led.fields must be a table of LED name = field path")
+        fields = tuple(
+            (str(k), _text(v, f"{where} led.fields.{k}", fail)) for k, v in value["fields"].items()
+        )
         given = [k for k, _ in fields]
         if sorted(given) != sorted(names):
             raise fail(f"{where} led.fields must name each LED {list(names)} once, got {given}")
         for _, path in fields:
             _parse_field_path(path, where, fail)
-        return LedSource(str(value["topic"]), fields=fields)
+        return LedSource(topic, fields=fields)
     if "field" not in value:
         raise fail(f"{where} led needs field (a path to a sequence) or fields (one per LED)")
-    order = tuple(str(x) for x in value.get("names", names))
+    given = value.get("names", list(names))
+    if not isinstance(given, list | tuple):
+        raise fail(f"{where} led.names must be a list of LED names, got {given!r}")
+    order = tuple(str(x) for x in given)
     wrong = [n for n in order if n != _SKIP_LED and n not in names]
     if wrong:
         raise fail(f"{where} led.names has {wrong[0]!r}, not an LED of the robot {list(names)}")
     if sorted(n for n in order if n != _SKIP_LED) != sorted(names):
         raise fail(f"{where} led.names must list each LED {list(names)} once, got {list(order)}")
-    _parse_field_path(str(value["field"]), where, fail)
-    return LedSource(str(value["topic"]), field=str(value["field"]), names=order)
+    field_path = _text(value["field"], f"{where} led.field", fail)
+    _parse_field_path(field_path, where, fail)
+    return LedSource(topic, field=field_path, names=order)
 
 
 def _parse_field_path(path: str, where: str, fail: Any) -> list[tuple[str, int | None]]:
@@ -321,18 +364,29 @@ class _Collected:
 
 
 def import_ros2(bag: Path, topic_map: TopicMap | Path, out: Path) -> Ros2ImportReport:
-    """Write the recording `out` from a rosbag2 bag (directory, .mcap or .db3)."""
-    from rosbags.highlevel import AnyReader, AnyReaderError
+    """Write the recording `out` from a rosbag2 bag (directory, .mcap or .db3).
+
+    `out` appears only when the import succeeds (written through a temporary file); an `out`
+    that is the bag, the map or one of its files, or whose folder does not exist, is refused
+    before the bag is read.
+    """
+    from rosbags.highlevel import AnyReader
 
     bag, out = Path(bag), Path(out)
+    map_path = topic_map.path if isinstance(topic_map, TopicMap) else Path(topic_map)
+    inputs = [bag, *([map_path] if map_path else [])]
+    refuse_input_as_output(inputs, out, "out")
+    check_output_folder(out, "out")
     tmap = topic_map if isinstance(topic_map, TopicMap) else load_topic_map(topic_map)
+    refuse_input_as_output([file for _, file in tmap.types], out, "out")
     if not bag.exists():
         raise SourceError("no such bag (a rosbag2 directory, .mcap or .db3 file)", bag)
+    store = _typestore(tmap)
     try:
-        reader = AnyReader([bag], default_typestore=_typestore(tmap))
+        reader = AnyReader([bag], default_typestore=store)
         reader.open()
-    except (AnyReaderError, FileNotFoundError, ValueError) as exc:
-        raise SourceError(f"not a readable rosbag2 bag: {exc}", bag) from None
+    except Exception as exc:  # rosbags and its YAML, MCAP and SQLite parsers raise their own
+        raise SourceError(f"not a readable rosbag2 bag: {_one_line(exc)}", bag) from None
     try:
         _check_topics(reader, tmap, bag)
         collected = _first_pass(reader, tmap, bag)
@@ -426,6 +480,21 @@ def _message_time(msg: Any, log_ns: int, tmap: TopicMap) -> int:
     return log_ns
 
 
+def _messages(reader: Any, connections: Sequence[Any], bag: Path) -> Iterator[tuple[Any, int, Any]]:
+    """(connection, log time, deserialized message) in log-time order; a damaged chunk or
+    message is a SourceError naming the bag (rosbags raises its parsers' own errors)."""
+    messages = reader.messages(connections=connections)
+    while True:
+        try:
+            connection, log_ns, raw = next(messages)
+            msg = reader.deserialize(raw, connection.msgtype)
+        except StopIteration:
+            return
+        except Exception as exc:  # struct, zstd, lz4, CDR or SQLite errors of a damaged bag
+            raise SourceError(f"the bag is damaged: {_one_line(exc)}", bag) from None
+        yield connection, log_ns, msg
+
+
 def _first_pass(reader: Any, tmap: TopicMap, bag: Path) -> _Collected:
     collected = _Collected(
         poses={r.robot_id: [] for r in tmap.robots},
@@ -442,8 +511,7 @@ def _first_pass(reader: Any, tmap: TopicMap, bag: Path) -> _Collected:
         by_topic.setdefault(tmap.tf_static_topic, []).append(("static", tmap.robots[0]))
     connections = [c for c in reader.connections if c.topic in by_topic]
     pose_frames: dict[str, set[str]] = {}
-    for connection, log_ns, raw in reader.messages(connections=connections):
-        msg = reader.deserialize(raw, connection.msgtype)
+    for connection, log_ns, msg in _messages(reader, connections, bag):
         for role, r in by_topic[connection.topic]:
             rid = r.robot_id
             if role == "camera_info":
@@ -515,7 +583,8 @@ def _intrinsics(r: RobotMap, infos: Mapping[str, Any], bag: Path) -> CameraIntri
             "(plumb_bob or rational_polynomial)",
             bag,
         )
-    if len(k) != 9 or k[0] <= 0 or k[4] <= 0 or info.width <= 0 or info.height <= 0:
+    finite = all(math.isfinite(x) for x in k) and all(math.isfinite(float(x)) for x in info.d)
+    if not finite or len(k) != 9 or k[0] <= 0 or k[4] <= 0 or info.width <= 0 or info.height <= 0:
         raise SourceError(
             f"CameraInfo {r.camera_info}: no calibration (K = {k}, {info.width}x{info.height})",
             bag,
@@ -534,7 +603,10 @@ def _camera_mount(
         return r.camera_mount, "the topic map"
     camera_frame = r.camera_frame or collected.camera_info[r.robot_id].header.frame_id
     assert r.base_frame is not None
-    T = static_chain(collected.static, r.base_frame, camera_frame)
+    try:
+        T = static_chain(collected.static, r.base_frame, camera_frame)
+    except ValueError as exc:  # scipy refuses a zero or non-finite quaternion
+        raise SourceError(f"a transform on {tmap.tf_static_topic}: {_one_line(exc)}", bag) from None
     if T is None:
         frames = sorted(
             {f for tf in collected.static for f in (tf.header.frame_id, tf.child_frame_id)}
@@ -597,9 +669,12 @@ def _write(
     reencoded = {r.robot_id: 0 for r in tmap.robots}
     metadata = {"source": "ledpretext.io.ros2", "source_bag": bag.name, "time": tmap.time}
     pending = 0
-    with RecordingWriter(out, robots, cameras, metadata=metadata) as writer:
-        for connection, log_ns, raw in reader.messages(connections=connections):
-            msg = reader.deserialize(raw, connection.msgtype)
+    # a temporary file until the last message: a failure leaves no recording that looks whole
+    with (
+        atomic_output(out, make_parents=False) as partial,
+        RecordingWriter(partial, robots, cameras, metadata=metadata) as writer,
+    ):
+        for connection, log_ns, msg in _messages(reader, connections, bag):
             t = _message_time(msg, log_ns, tmap)
             while pending < len(events) and events[pending][0] <= t:
                 _write_event(writer, events[pending], bag)
@@ -611,10 +686,9 @@ def _write(
                 reencoded[r.robot_id] += converted
         for event in events[pending:]:
             _write_event(writer, event, bag)
-    empty = [rid for rid, n in frames.items() if n == 0]
-    if empty:
-        out.unlink(missing_ok=True)
-        raise SourceError(f"image topic of {', '.join(empty)} has no messages", bag)
+        empty = [rid for rid, n in frames.items() if n == 0]
+        if empty:
+            raise SourceError(f"image topic of {', '.join(empty)} has no messages", bag)
     return frames, reencoded
 
 
@@ -645,22 +719,29 @@ def _jpeg(
     if msgtype == COMPRESSED_IMAGE:
         data = bytes(msg.data)
         if data[:2] == b"\xff\xd8":
+            size = jpeg_size(data)
+            if size is None:
+                raise SourceError("a CompressedImage is JPEG data without a frame header", bag)
+            _check_size(size, cam, bag)  # labels project with CameraInfo: sizes must agree
             return data, 0
         bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if bgr is None:
             raise SourceError(f"a CompressedImage in format {msg.format!r} does not decode", bag)
     else:
         bgr = _raw_to_bgr(msg, bag)
-    if (bgr.shape[1], bgr.shape[0]) != (cam.width, cam.height):
-        raise SourceError(
-            f"an image is {bgr.shape[1]}x{bgr.shape[0]} but its CameraInfo says "
-            f"{cam.width}x{cam.height}",
-            bag,
-        )
+    _check_size((bgr.shape[1], bgr.shape[0]), cam, bag)
     ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, tmap.jpeg_quality])
     if not ok:
         raise SourceError("an image could not be encoded as JPEG", bag)
     return encoded.tobytes(), 1
+
+
+def _check_size(size: tuple[int, int], cam: CameraIntrinsics, bag: Path) -> None:
+    if size != (cam.width, cam.height):
+        raise SourceError(
+            f"an image is {size[0]}x{size[1]} but its CameraInfo says {cam.width}x{cam.height}",
+            bag,
+        )
 
 
 def _raw_to_bgr(msg: Any, bag: Path) -> np.ndarray:

@@ -12,6 +12,7 @@ from ledpretext.synth.generate import (
     prepare,
     render_frame,
     truth_path,
+    write_truth,
 )
 from ledpretext.synth.preview import contact_sheet
 from ledpretext.synth.render import Frame, Lighting, Renderer, RobotInView, RobotState, base_pose
@@ -34,4 +35,5 @@ __all__ = [
     "prepare",
     "render_frame",
     "truth_path",
+    "write_truth",
 ]

@@ -15,6 +15,7 @@ from tqdm import tqdm
 
 from ledpretext import geometry
 from ledpretext.errors import ConfigError
+from ledpretext.fsio import atomic_output, check_output_folder
 from ledpretext.robots import ROBOMASTER_CAMERA, CameraIntrinsics, RobotDescription, robomaster_s1
 from ledpretext.synth import faults, policy
 from ledpretext.synth.faults import FaultConfig
@@ -351,9 +352,13 @@ def generate(config: SynthConfig, path: str | Path, progress: bool = True) -> pd
     occluded_fraction, led_<name> (the peer's LED states), facing_<name> (as the index defines
     it), seen_<name> (the LED is drawn, facing the camera and not hidden), and what the injected
     faults did (see `fault_columns`).
+
+    `path` appears only when the whole recording is written (through a temporary file beside
+    it); a folder that does not exist is refused before anything is rendered.
     """
     from ledpretext.recording import RecordingWriter
 
+    check_output_folder(path, "out")
     synth = prepare(config)
     cams = {rid: synth.recorded.cam for rid in ROBOT_IDS}
     metadata = {
@@ -363,9 +368,14 @@ def generate(config: SynthConfig, path: str | Path, progress: bool = True) -> pd
     }
     rows: list[dict] = []
     n_frames = sum(len(t) for t in synth.frame_times.values())
-    bar = tqdm(total=n_frames, desc="synth", unit="frame", disable=not progress)
     frame_number = {rid: 0 for rid in ROBOT_IDS}
-    with RecordingWriter(path, robots=synth.robots, cameras=cams, metadata=metadata) as writer:
+    with (
+        # the bar closes on the way out, before the CLI prints an error as the last line;
+        # a temporary file until the last frame: a failure leaves no recording that looks whole
+        tqdm(total=n_frames, desc="synth", unit="frame", disable=not progress) as bar,
+        atomic_output(path, make_parents=False) as partial,
+        RecordingWriter(partial, robots=synth.robots, cameras=cams, metadata=metadata) as writer,
+    ):
         for t, _, kind, rid, i in _events(synth):
             if kind == "pose":
                 m = synth.recorded.mocap[rid]
@@ -378,7 +388,6 @@ def generate(config: SynthConfig, path: str | Path, progress: bool = True) -> pd
                 writer.write_image(rid, t, jpeg)
                 rows.extend(truth["rows"])
                 bar.update(1)
-    bar.close()
     return fault_columns(synth, pd.DataFrame(rows))
 
 
@@ -416,3 +425,12 @@ def truth_path(recording: str | Path) -> Path:
     """Where `ledpretext synth` writes a recording's truth table: beside it, `<stem>.truth.parquet`."""
     path = Path(recording)
     return path.with_name(f"{path.stem}.truth.parquet")
+
+
+def write_truth(truth: pd.DataFrame, recording: str | Path) -> Path:
+    """Write `truth` to `truth_path(recording)` through a temporary file: a full disk leaves
+    no table that looks whole (OutputError names the file)."""
+    out = truth_path(recording)
+    with atomic_output(out, make_parents=False) as partial:
+        truth.to_parquet(partial, index=False)
+    return out
