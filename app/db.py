@@ -8,17 +8,25 @@ read while one writes.
 
 from __future__ import annotations
 
+import errno
 import sqlite3
 from collections.abc import Iterator, Sequence
 from contextlib import closing, contextmanager
 from pathlib import Path
+
+from app.paths import within
 
 DB_NAME = "ledpretext.sqlite"  # in the runs folder
 BUSY_TIMEOUT_MS = 10_000  # wait this long for another writer before "database is locked"
 
 
 def db_path(runs_dir: Path) -> Path:
-    return Path(runs_dir) / DB_NAME
+    """The database file of a runs folder; OSError when it is a symlink that leads out of it
+    (every write to it would land elsewhere)."""
+    path = Path(runs_dir) / DB_NAME
+    if within(runs_dir, path) is None:
+        raise OSError(errno.EPERM, "leads out of the runs folder (a symlink); refused", DB_NAME)
+    return path
 
 
 def connect(path: Path) -> sqlite3.Connection:

@@ -58,8 +58,12 @@ def serve(settings: Settings) -> None:
     import torch
     import uvicorn
 
+    from app.scene import check_port_free
+
     if settings.torch_threads:  # process-wide, so only here and not in create_app
         torch.set_num_threads(settings.torch_threads)
+    # Before anything starts (the 3D scene, jobs): a taken port fails in one line naming it.
+    check_port_free(settings.host, settings.port, "the dashboard", "port")
     app = create_app(settings)
     resolved: Settings = app.state.services.settings
     shown = "127.0.0.1" if resolved.host in ("0.0.0.0", "::") else resolved.host

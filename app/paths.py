@@ -8,7 +8,8 @@ file is opened; only files with the expected suffix are accepted.
 from __future__ import annotations
 
 import os
-from collections.abc import Iterator
+import re
+from collections.abc import Iterator, Mapping
 from pathlib import Path, PurePosixPath
 
 
@@ -71,6 +72,13 @@ def list_ids(root: Path, suffix: str, limit: int = 10_000) -> Iterator[str]:
     yield from sorted(found)[:limit]
 
 
+def within(root: Path, path: Path) -> Path | None:
+    """`path` resolved (symlinks followed, nothing opened) when it stays below `root`, else None:
+    for files the server builds the path of itself, such as an evaluation's summary.json."""
+    resolved = Path(path).resolve()
+    return resolved if resolved.is_relative_to(Path(root).resolve()) else None
+
+
 def id_of(root: Path, path: Path) -> str | None:
     """The id of `path` below `root`, or None when it is outside."""
     try:
@@ -78,3 +86,33 @@ def id_of(root: Path, path: Path) -> str | None:
     except ValueError:
         return None
     return rel.as_posix()
+
+
+# An absolute POSIX path of two or more segments, not part of a URL or a relative path.
+_ABSOLUTE = re.compile(r"(?<![\w.:/~-])/(?:[^\s'\"`,;:()\[\]{}<>/]+/)+[^\s'\"`,;:()\[\]{}<>/]*")
+
+
+def redact_paths(text: str, roots: Mapping[Path, str]) -> str:
+    """`text` with no absolute server path: below a root (root -> its label, e.g. runs folder ->
+    "runs") as `label/relative`, any other path as its file name only."""
+    ordered = sorted(((Path(r).resolve(), label) for r, label in roots.items()),
+                     key=lambda item: -len(str(item[0])))  # fmt: skip
+
+    def public(match: re.Match[str]) -> str:
+        found = match.group(0)
+        for root, label in ordered:
+            rel = _relative(found, root)
+            if rel is not None:
+                return f"{label}/{rel}" if rel else label
+        return PurePosixPath(found.rstrip("/")).name or "/"
+
+    return _ABSOLUTE.sub(public, text)
+
+
+def _relative(found: str, root: Path) -> str | None:
+    text = str(root)
+    if found == text or found == f"{text}/":
+        return ""
+    if found.startswith(f"{text}/"):
+        return found[len(text) + 1 :]
+    return None

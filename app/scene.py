@@ -15,6 +15,7 @@ import contextlib
 import hmac
 import json
 import math
+import socket
 import threading
 from http.cookies import SimpleCookie
 from urllib.parse import parse_qs, urlsplit
@@ -30,6 +31,24 @@ from ledpretext.recording import Recording
 ROBOT_COLOURS = ((70, 130, 200), (200, 140, 60), (120, 170, 90), (160, 100, 180))
 LED_ON = (255, 40, 30)
 LED_OFF = (45, 45, 50)
+
+
+def check_port_free(host: str, port: int, what: str, field: str) -> None:
+    """ConfigError naming `port` when it cannot be bound on `host` (taken, or not allowed)."""
+    if port == 0:  # any free port: the system picks one
+        return
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    with socket.socket(family, socket.SOCK_STREAM) as probe:
+        # As asyncio and uvicorn bind: a port in TIME_WAIT counts as free, a listener does not.
+        probe.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            probe.bind((host.strip("[]"), port))
+        except OSError as exc:
+            raise ConfigError(
+                f"port {port} on {host} is not free for {what} ({exc.strerror or exc}); "
+                "pick another port",
+                field=field,
+            ) from None
 
 
 def token_ok(expected: str, header_block: str, target: str) -> bool:
@@ -150,7 +169,22 @@ class Scene:
 
         self.token = token
         internal_port = 0 if token else port
+        if token:
+            check_port_free(host, port, "the 3D scene", "viser_port")
+        else:
+            check_port_free("127.0.0.1", port, "the 3D scene", "viser_port")
         self.server = viser.ViserServer(host="127.0.0.1", port=internal_port, verbose=False)
+        if internal_port and self.server.get_port() != internal_port:
+            # viser moves on to the next free port by itself (maybe the dashboard's own): taken
+            # between the check and its start, the asked port is refused rather than changed.
+            got = self.server.get_port()
+            with contextlib.suppress(Exception):
+                self.server.stop()
+            raise ConfigError(
+                f"port {internal_port} is not free for the 3D scene (viser took {got} instead); "
+                "pick another port",
+                field="viser_port",
+            )
         self.server.gui.configure_theme(dark_mode=True, show_logo=False, show_share_button=False)
         # A one-line status: the panel shows it instead of viser's own server controls.
         self._status = self.server.gui.add_markdown("waiting for the dashboard's timeline")

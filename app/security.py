@@ -1,10 +1,17 @@
-"""Access control (an ASGI middleware): the token when exposed, the Host header on loopback.
+"""Access control (an ASGI middleware): the token when exposed, the Host header on loopback, and
+cross-site request refusal for every state-changing request.
 
 With a token, every HTTP request and websocket must carry it: `Authorization: Bearer <token>`,
 the `ledpretext_token` cookie, or `?token=<token>`. A page opened with `?token=` gets the cookie
 (HttpOnly, SameSite=Strict) and is redirected to the same URL without it, so the token leaves the
 address bar; the cookie then also opens the 3D scene on its own port (cookies ignore ports).
 Without a token (loopback), requests must name a loopback host, which defeats DNS rebinding.
+
+A POST, PUT, PATCH or DELETE must also carry `Content-Type: application/json` or an
+`X-Requested-With` header (neither can come from a cross-site form without a CORS preflight, which
+this server never grants), and is refused (403) when `Sec-Fetch-Site` says another site sent it or
+its `Origin` is not this server's; on loopback too, since any page the user visits can post to
+127.0.0.1.
 """
 
 from __future__ import annotations
@@ -17,6 +24,9 @@ from urllib.parse import parse_qsl, urlencode
 from app.settings import TOKEN_COOKIE, Settings
 
 LOOPBACK_NAMES = {"127.0.0.1", "localhost", "::1", "[::1]"}
+STATE_CHANGING = frozenset({"POST", "PUT", "PATCH", "DELETE"})
+# Fetch metadata a browser sends for the dashboard's own requests ("none": typed by the user).
+OWN_FETCH_SITES = frozenset({"same-origin", "none"})
 
 
 class AccessMiddleware:
@@ -30,6 +40,10 @@ class AccessMiddleware:
             await self.app(scope, receive, send)
             return
         headers = {k.decode("latin-1").lower(): v.decode("latin-1") for k, v in scope["headers"]}
+        refusal = cross_site_refusal(scope, headers)
+        if refusal is not None:
+            await _reply(scope, send, 403, refusal)
+            return
         if self.token is None:
             host = headers.get("host", "")
             name = host.rsplit(":", 1)[0] if not host.startswith("[") else host.split("]")[0] + "]"
@@ -57,6 +71,25 @@ class AccessMiddleware:
     def _ok(self, given: str | None) -> bool:
         assert self.token is not None
         return bool(given) and hmac.compare_digest(given.encode(), self.token.encode())
+
+
+def cross_site_refusal(scope, headers: dict[str, str]) -> str | None:
+    """Why a state-changing request looks sent by another site (None when it does not)."""
+    if scope["type"] != "http" or scope.get("method", "GET").upper() not in STATE_CHANGING:
+        return None
+    fetch_site = headers.get("sec-fetch-site")
+    if fetch_site is not None and fetch_site.lower() not in OWN_FETCH_SITES:
+        return f"refused: a {fetch_site} request may not change anything here"
+    origin = headers.get("origin")
+    if origin is not None and origin.split("://", 1)[-1].lower() != headers.get("host", "").lower():
+        return f"refused: the request's origin {origin!r} is not this dashboard"
+    media = headers.get("content-type", "").split(";", 1)[0].strip().lower()
+    if media != "application/json" and "x-requested-with" not in headers:
+        return (
+            "refused: a request that changes something needs 'Content-Type: application/json' "
+            "or an 'X-Requested-With' header"
+        )
+    return None
 
 
 def _header_token(headers: dict[str, str]) -> str | None:

@@ -65,6 +65,11 @@ class Settings:
             raise ConfigError(
                 "must be 8-256 URL-safe characters (letters, digits, . _ ~ -)", field=TOKEN_ENV
             )
+        if self.viser_port and self.viser_port == self.port:
+            raise ConfigError(
+                f"port {self.port} is the dashboard's own; the 3D scene needs another",
+                field="viser_port",
+            )
         if self.max_jobs < 1:
             raise ConfigError(f"must be >= 1, got {self.max_jobs}", field="max_jobs")
         return dataclasses.replace(

@@ -38,6 +38,7 @@ from ledpretext.config import TrainConfig
 from ledpretext.errors import ConfigError
 
 LOCAL = "http://127.0.0.1"
+JSON = {"Content-Type": "application/json"}  # what a bodiless POST needs (not cross-site)
 WAIT_S = 900.0  # generous: jobs start a Python with torch, on a machine that may be busy
 TERMINAL = {"succeeded", "failed", "cancelled"}
 
@@ -566,7 +567,7 @@ def test_cancel_stops_the_process_and_resume_continues_from_its_checkpoint(
             lambda: first_epoch.is_file() and job(client, launched["id"]), "the first checkpoint"
         )
         pids.append(running["pid"])
-        cancelled = client.post(f"/api/jobs/{launched['id']}/cancel")
+        cancelled = client.post(f"/api/jobs/{launched['id']}/cancel", headers=JSON)
         assert cancelled.status_code == 200
         body = cancelled.json()
         assert body["state"] == "cancelled" and body["exit_code"] == -signal.SIGTERM
@@ -575,7 +576,7 @@ def test_cancel_stops_the_process_and_resume_continues_from_its_checkpoint(
         assert first_epoch.is_file()  # what it wrote stays
         log = client.get(f"/api/jobs/{launched['id']}/log").json()["lines"]
         assert log[-1] == f"[job {launched['id']} cancelled: killed by SIGTERM]"
-        again = client.post(f"/api/jobs/{launched['id']}/cancel")
+        again = client.post(f"/api/jobs/{launched['id']}/cancel", headers=JSON)
         assert again.status_code == 409 and "already cancelled" in again.json()["detail"]
 
         done = body["outputs"]["epochs_done"]
@@ -598,7 +599,7 @@ def test_cancel_stops_the_process_and_resume_continues_from_its_checkpoint(
             finished["outputs"]["checkpoints"][-1]
             == f"long/checkpoints/epoch_{done + 1:03d}.safetensors"
         )
-        nothing_left = client.post(f"/api/jobs/{second['id']}/resume")
+        nothing_left = client.post(f"/api/jobs/{second['id']}/resume", headers=JSON)
         assert nothing_left.status_code == 409 and "all its" in nothing_left.json()["detail"]
 
 
@@ -668,9 +669,12 @@ def test_jobs_wait_their_turn_one_at_a_time(workspace: Workspace) -> None:
         )
         pids.append(running["pid"])
         assert job(client, second["id"])["state"] == "queued"  # max_jobs = 1
-        cancelled = client.post(f"/api/jobs/{second['id']}/cancel").json()
+        cancelled = client.post(f"/api/jobs/{second['id']}/cancel", headers=JSON).json()
         assert cancelled["state"] == "cancelled" and cancelled["pid"] is None  # never started
-        assert client.post(f"/api/jobs/{first['id']}/cancel").json()["state"] == "cancelled"
+        assert (
+            client.post(f"/api/jobs/{first['id']}/cancel", headers=JSON).json()["state"]
+            == "cancelled"
+        )
 
 
 # ============================================================================================
@@ -711,8 +715,8 @@ def test_job_endpoints_refuse_unknown_jobs_and_the_forms_are_served(workspace: W
     with client_for(workspace) as client:
         for path in ("/api/jobs/0123456789ab", "/api/jobs/../../etc", "/api/jobs/xyz/log"):
             assert client.get(path).status_code == 404, path
-        assert client.post("/api/jobs/0123456789ab/cancel").status_code == 404
-        assert client.post("/api/jobs/0123456789ab/resume").status_code == 404
+        assert client.post("/api/jobs/0123456789ab/cancel", headers=JSON).status_code == 404
+        assert client.post("/api/jobs/0123456789ab/resume", headers=JSON).status_code == 404
         form = client.get("/api/jobs/forms/train").json()
         assert form["config"] == "ledpretext.config.TrainConfig"
         sections = {s["name"]: s for s in form["sections"]}

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import os
 import re
 import time
 import types
@@ -21,9 +22,11 @@ from pathlib import Path
 from typing import Any
 
 from app.paths import NotListed, PathRefused, resolve_id
+from ledpretext.checkpoint import load_checkpoint
 from ledpretext.config import TrainConfig
 from ledpretext.configio import field_docs, from_dict, to_dict
-from ledpretext.errors import ConfigError, LedpretextError
+from ledpretext.data import DataConfig
+from ledpretext.errors import CheckpointError, ConfigError, LedpretextError
 from ledpretext.evaluate import EvalConfig
 from ledpretext.evaluate import preflight as eval_preflight
 from ledpretext.model import MODELS, ModelConfig
@@ -274,20 +277,26 @@ class Launcher:
         data["init_from"] = None if init in (None, "") else str(self._checkpoint(init, "init_from"))
         config = from_dict(TrainConfig, data)
         name = check_name(name or default_run_name(config))
-        if (self.runs_dir / name).exists() or self.busy(name):
+        if os.path.lexists(self.runs_dir / name) or self.busy(name):
             raise ConfigError(
                 f"the runs folder already has a run {name!r}; pick another name, or resume "
                 "that run's job",
                 field="name",
             )
-        config.run_dir = self.runs_dir / name
+        config.run_dir = self.output_dir(name, "name")
         config.progress = False
+        if config.data.exclude is not None:
+            check_text_file(config.data.exclude, "data.exclude")
         try:
             robot = train_preflight(config)
         except ConfigError:
             raise
         except LedpretextError as exc:
             raise ConfigError(exc.problem, field="data.recordings") from exc
+        except UnicodeError as exc:
+            # The library's readers should raise ConfigError themselves; until they all do, a
+            # file it cannot decode is still one line naming the field, never a 500.
+            raise ConfigError(f"a file is not text: {exc}", field="data.exclude") from exc
         n_leds = len(robot.leds)
         given_leds, value = lookup(given, "model.n_leds")
         if given_leds and value != n_leds:
@@ -323,7 +332,13 @@ class Launcher:
         data["checkpoint"] = str(checkpoint)
         self.recordings(data, "recordings")
         config = from_dict(EvalConfig, data)
+        config.validate()
         config.progress = False
+        chosen = bool(config.recordings)
+        if not chosen:
+            # The checkpoint's own recordings, checked here: the library would open whatever
+            # its config names, relative to the server's working directory.
+            config.recordings = tuple(self.checkpoint_recordings(checkpoint))
         eval_preflight(config)
         run = (
             checkpoint.parent.parent
@@ -334,17 +349,96 @@ class Launcher:
         if name:
             name = check_name(name)
             out = (base / name).as_posix()
-            if (self.runs_dir / out).exists() or self.busy(out):
+            if os.path.lexists(self.runs_dir / out) or self.busy(out):
                 raise ConfigError(f"the run already has an evaluation {name!r}", field="name")
         else:
-            stem = default_eval_name(checkpoint, config)
+            named = config if chosen else dataclasses.replace(config, recordings=())
+            stem = default_eval_name(checkpoint, named)
             name, k = stem, 1
-            while (self.runs_dir / base / name).exists() or self.busy((base / name).as_posix()):
+            while os.path.lexists(self.runs_dir / base / name) or self.busy(
+                (base / name).as_posix()
+            ):
                 k += 1
                 name = f"{stem}-{k}"
             out = (base / name).as_posix()
-        config.out_dir = self.runs_dir / out
+        config.out_dir = self.output_dir(out, "name")
         return name, config, out
+
+    def output_dir(self, out: str, field: str) -> Path:
+        """The folder `out` (runs-relative) a job writes, refused when a symlink on the way
+        leads it out of the runs folder: the job would write through it."""
+        path = self.runs_dir / out
+        if not path.resolve().is_relative_to(self.runs_dir):
+            raise ConfigError(
+                f"the output folder runs/{out} leads out of the runs folder (a symlink on the "
+                "way); refused",
+                field=field,
+            )
+        return path
+
+    def check_inside(self, config: TrainConfig) -> None:
+        """ConfigError when a stored training config names a file outside the data or runs
+        folder (a job launched when the server ran on other folders), before anything opens."""
+        for path in config.data.all_recordings():
+            if inside(self.data_dir, path) is None:
+                raise ConfigError(
+                    f"the run's recording {Path(path).name} is not below the data folder",
+                    field="data.recordings",
+                )
+        for field, path in (("data.exclude", config.data.exclude), ("init_from", config.init_from)):
+            if path is not None and inside(self.runs_dir, path) is None:
+                raise ConfigError(
+                    f"the run's {Path(path).name} is not below the runs folder", field=field
+                )
+
+    def checkpoint_recordings(self, checkpoint: Path) -> list[Path]:
+        """The recordings a checkpoint's embedded config names, as files below the data folder:
+        relative paths are taken from the data folder; anything outside it is refused unread."""
+        try:
+            data_cfg = from_dict(
+                DataConfig, load_checkpoint(checkpoint).config.get("data", {}), prefix="data."
+            )
+        except (CheckpointError, ConfigError) as exc:
+            raise ConfigError(exc.problem, field="checkpoint") from exc
+        paths = []
+        for given in data_cfg.all_recordings():
+            path = inside(self.data_dir, given)
+            if path is None:
+                # Refused before any look: the answer is the same whether such a file exists.
+                raise ConfigError(
+                    f"the checkpoint's config names a recording outside the data folder "
+                    f"({Path(given).name}); pick the recordings to evaluate on",
+                    field="recordings",
+                )
+            paths.append(path)
+        return paths
+
+
+def inside(root: Path, given: str | Path) -> Path | None:
+    """`given` (relative paths taken from `root`) resolved, symlinks followed, when it is below
+    `root`; None otherwise. Nothing is opened or looked at outside `root`."""
+    path = Path(given)
+    if ".." in path.parts:
+        return None
+    resolved = (root / path).resolve()  # root / an absolute path is that path
+    return resolved if resolved.is_relative_to(root) else None
+
+
+def check_text_file(path: str | Path, field: str) -> None:
+    """ConfigError naming `field` when the file is not UTF-8 text (a picked binary file)."""
+    block = 1 << 20
+    try:
+        with open(path, "rb") as f:
+            head = f.read(block)
+        head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        if len(head) < block or exc.start < block - 3:  # not a character cut by the block's end
+            raise ConfigError(
+                f"{Path(path).name} is not a text file (not UTF-8); pick an exclusion list",
+                field=field,
+            ) from None
+    except OSError as exc:
+        raise ConfigError(f"cannot read {Path(path).name}: {exc.strerror}", field=field) from None
 
 
 def _resolve(root: Path, file_id: str, suffix: str, kind: str, folder: str, field: str) -> Path:

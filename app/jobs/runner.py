@@ -26,10 +26,11 @@ from typing import Any
 import ledpretext
 from app.jobs import procs
 from app.jobs.store import JobRecord, JobStore, State
-from app.jobs.watch import read_json
+from app.jobs.watch import open_own, read_json
 from app.paths import id_of, list_ids
 from ledpretext.checkpoint import checkpoint_epoch
 from ledpretext.errors import CheckpointError
+from ledpretext.fsio import OutputError, write_text
 
 JOBS_DIR = ".jobs"  # below the runs folder: hidden, so the catalog never lists it
 
@@ -68,6 +69,7 @@ class Runner:
         cancel_grace_s: float = 15.0,
         poll_s: float = 0.5,
         python: str = sys.executable,
+        cwd: Path | None = None,
     ) -> None:
         if max_parallel < 1:
             raise ValueError(f"max_parallel must be >= 1, got {max_parallel}")
@@ -77,6 +79,9 @@ class Runner:
         self.cancel_grace_s = cancel_grace_s
         self.poll_s = poll_s
         self.python = python
+        # Jobs run in the data folder: a recording path a checkpoint names relative is taken from
+        # there, as the launcher checked it, never from wherever the server was started.
+        self.cwd = cwd
         self._procs: dict[str, subprocess.Popen] = {}  # jobs this runner started
         self._adopted: dict[str, tuple[int, int | None]] = {}  # jobs of an earlier server
         self._lock = threading.RLock()
@@ -166,12 +171,11 @@ class Runner:
 
     def _spawn(self, job: JobRecord) -> None:
         folder = job_dir(self.runs_dir, job.id)
-        folder.mkdir(parents=True, exist_ok=True)
         config_path = folder / "config.json"
-        config_path.write_text(json.dumps(job.config, indent=2))
         command = job_command(job, config_path, self.python)
         log_path = self.runs_dir / job.log_path
         try:
+            write_text(config_path, json.dumps(job.config, indent=2))
             with open(log_path, "ab") as log:
                 log.write(f"$ {shlex.join(command)}\n".encode())
                 log.flush()
@@ -181,9 +185,10 @@ class Runner:
                     stdout=log,
                     stderr=subprocess.STDOUT,
                     env=child_env(),
+                    cwd=self.cwd if self.cwd is not None and self.cwd.is_dir() else None,
                     start_new_session=True,  # its own process group: cancel signals all of it
                 )
-        except OSError as exc:
+        except (OSError, OutputError) as exc:  # a full disk, or a runs folder gone read-only
             self.store.finish(job.id, "failed", error=f"could not start the process: {exc}")
             return
         self._procs[job.id] = proc
@@ -270,7 +275,8 @@ def collect_outputs(job: JobRecord, runs_dir: Path) -> dict[str, Any]:
         ]
         last = folder / "last.safetensors"
         with contextlib.suppress(CheckpointError):  # what a resume starts from
-            out["epochs_done"] = checkpoint_epoch(last) if last.is_file() else 0
+            own = last.is_file() and not last.is_symlink()  # a link could lead out of runs/
+            out["epochs_done"] = checkpoint_epoch(last) if own else 0
         progress = read_json(folder / "progress.json")
         if progress is not None:
             out["progress"] = progress
@@ -299,7 +305,7 @@ def finished_outputs(job: JobRecord, runs_dir: Path) -> bool:
 def error_line(log_path: Path, max_bytes: int = 64 * 1024) -> str | None:
     """The line that says why a job failed: the CLI's one-line error, or a traceback's last."""
     try:
-        with open(log_path, "rb") as f:
+        with open_own(log_path) as f:
             f.seek(max(0, log_path.stat().st_size - max_bytes))
             lines = f.read().decode("utf-8", errors="replace").splitlines()
     except OSError:

@@ -29,6 +29,7 @@ from app.jobs.watch import (
     read_new_text,
     training_progress,
 )
+from app.paths import redact_paths
 from ledpretext.checkpoint import checkpoint_epoch
 from ledpretext.config import TrainConfig
 from ledpretext.configio import from_dict, to_dict
@@ -61,7 +62,9 @@ class Jobs:
     ) -> None:
         self.runs_dir = Path(runs_dir).resolve()
         self.store = JobStore(db_path(self.runs_dir))
-        self.runner = Runner(self.store, self.runs_dir, max_parallel, cancel_grace_s)
+        self.runner = Runner(
+            self.store, self.runs_dir, max_parallel, cancel_grace_s, cwd=Path(data_dir).resolve()
+        )
         self.launcher = Launcher(data_dir, self.runs_dir, busy=self._busy)
         if start:
             self.runner.start()
@@ -85,6 +88,8 @@ class Jobs:
     def submit(self, checked: Checked, resumed_from: str | None = None) -> JobRecord:
         job_id = new_job_id()
         metrics = "metrics.jsonl" if checked.kind == "train" else "summary.json"
+        # The job's folder first: on a full disk the launch fails before a job is queued.
+        (self.runs_dir / JOBS_DIR / job_id).mkdir(parents=True, exist_ok=True)
         job = self.store.create(
             checked.kind,  # type: ignore[arg-type]
             checked.name,
@@ -95,7 +100,6 @@ class Jobs:
             resumed_from=resumed_from,
             job_id=job_id,
         )
-        (self.runs_dir / JOBS_DIR / job_id).mkdir(parents=True, exist_ok=True)
         self.runner.wake()
         return job
 
@@ -133,6 +137,8 @@ class Jobs:
                 "continue it"
             )
         config.resume = True
+        self.launcher.output_dir(job.out_dir, "name")  # a symlink may have been put there since
+        self.launcher.check_inside(config)  # the server may run on other folders now
         train_preflight(config)  # the recordings may have gone since
         checked = Checked("train", job.name, job.out_dir, to_dict(config))
         return self.submit(checked, resumed_from=job_id)
@@ -167,8 +173,8 @@ class Jobs:
             "exit_code": job.exit_code,
             "pid": job.pid,
             "cancel_requested": job.cancel_requested,
-            "error": job.error,
-            "note": job.note,
+            "error": self._public(job.error),
+            "note": self._public(job.note),
             "resumed_from": job.resumed_from,
             "config": job.config,
             "outputs": {k: v for k, v in outputs.items() if k != "progress"},
@@ -176,6 +182,13 @@ class Jobs:
             "resumable": self.resumable(job),
         }
         return view
+
+    def _public(self, text: str | None) -> str | None:
+        """A job's error or note as the browser gets it: no absolute server path."""
+        if text is None:
+            return None
+        roots = {self.launcher.data_dir: "data", self.runs_dir: "runs"}
+        return redact_paths(text, roots)
 
     def progress(self, job: JobRecord, outputs: dict[str, Any], now: float) -> Progress | None:
         if job.state == "queued":

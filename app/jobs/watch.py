@@ -9,8 +9,10 @@ consumed up to the last complete line, and a file that is being replaced reads a
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import math
+import os
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -34,9 +36,18 @@ class Progress:
     updated_at: float | None  # unix seconds of the progress file
 
 
+def open_own(path: Path):
+    """Open a file a job wrote, for reading; a symlink there (which could lead out of the runs
+    folder) is refused with OSError, never followed. The folders were checked at launch."""
+    if os.path.islink(path):  # looked at first: not even an attempt to open what it names
+        raise OSError(errno.ELOOP, "a symlink is not followed", str(path))
+    return os.fdopen(os.open(path, os.O_RDONLY | getattr(os, "O_NOFOLLOW", 0)), "rb")
+
+
 def read_json(path: Path) -> dict[str, Any] | None:
     try:
-        data = json.loads(Path(path).read_text())
+        with open_own(path) as f:
+            data = json.loads(f.read())
     except (OSError, ValueError):
         return None
     return data if isinstance(data, dict) else None
@@ -45,7 +56,7 @@ def read_json(path: Path) -> dict[str, Any] | None:
 def read_jsonl(path: Path, offset: int = 0) -> tuple[list[dict[str, Any]], int]:
     """Complete JSON lines from byte `offset` on, and the offset after the last complete one."""
     try:
-        with open(path, "rb") as f:
+        with open_own(path) as f:
             f.seek(offset)
             data = f.read()
     except OSError:
@@ -87,7 +98,7 @@ def read_new_text(path: Path, offset: int) -> tuple[list[str], int]:
         size = Path(path).stat().st_size
         if size < offset:  # truncated or replaced: start over
             offset = 0
-        with open(path, "rb") as f:
+        with open_own(path) as f:
             f.seek(max(offset, size - LOG_TAIL_BYTES))
             data = f.read()
     except OSError:
@@ -101,7 +112,7 @@ def log_tail(path: Path, lines: int = 200) -> tuple[list[str], int]:
     """The last `lines` lines of a log (with a partial last line), and its size."""
     try:
         size = Path(path).stat().st_size
-        with open(path, "rb") as f:
+        with open_own(path) as f:
             f.seek(max(0, size - LOG_TAIL_BYTES))
             data = f.read()
     except OSError:

@@ -14,8 +14,9 @@ from typing import Annotated
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
 
+from app.db import db_path
 from app.errors import bad_request, not_found
-from app.paths import id_of, list_ids, resolve_id
+from app.paths import id_of, list_ids, resolve_id, within
 from app.routers import ServicesDep
 from app.schemas_audit import (
     AuditFinding,
@@ -43,7 +44,7 @@ _stores: dict[Path, AuditStore] = {}
 
 def audit_store(services: Services) -> AuditStore:
     """The runs folder's store (one object per file: it remembers that the schema exists)."""
-    path = services.settings.runs_dir / "ledpretext.sqlite"
+    path = db_path(services.settings.runs_dir)
     if path not in _stores:
         _stores[path] = AuditStore(path)
     return _stores[path]
@@ -155,6 +156,8 @@ def findings(
     """One page of the findings of a recording's audit, with their reviews and counts per kind."""
     rec = services.catalog.recording(recording)
     path = services.catalog.recording_path(recording)
+    if len(kind) > len(KINDS):
+        raise bad_request(f"{len(kind)} kinds given; there are only {len(KINDS)}")
     unknown = [k for k in kind if k not in KINDS]
     if unknown:
         raise bad_request(f"unknown kinds {unknown}; kinds: {', '.join(KINDS)}")
@@ -239,6 +242,8 @@ def _exclusion_file(services: Services, file_id: str) -> ExclusionFile:
 def exclusion_files(services: ServicesDep) -> list[ExclusionFile]:
     """Exclusion lists in `<runs>/exclusions/` (what the Train form offers for --exclude)."""
     folder = services.settings.runs_dir / EXCLUSIONS
+    if within(services.settings.runs_dir, folder) is None:  # a symlink out: not listed, not read
+        return []
     return [_exclusion_file(services, f"{EXCLUSIONS}/{i}") for i in list_ids(folder, ".csv")]
 
 
@@ -262,6 +267,8 @@ def export_exclusions(services: ServicesDep, request: ExclusionRequest) -> Exclu
     suffix = "reviewed" if rule.mode == "reviewed" else f"score{rule.min_score:.2f}"
     name = f"{path.stem}-{suffix}.csv"
     file_id = f"{EXCLUSIONS}/{name}"
+    if within(services.settings.runs_dir, services.settings.runs_dir / file_id) is None:
+        raise bad_request(f"runs/{EXCLUSIONS} leads out of the runs folder (a symlink); refused")
     write_exclusion_list(
         services.settings.runs_dir / file_id,
         [(path.name, r, led) for r, led in entries],

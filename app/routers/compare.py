@@ -41,6 +41,10 @@ from ledpretext.evaluate import point_plot, table_markdown, table_one
 router = APIRouter(tags=["compare"])
 EvalsQ = Query(description="evaluation ids (repeat the parameter), as /api/evals lists them")
 EPOCH = re.compile(r"epoch_(\d+)\.safetensors$")
+# Fan-out caps: Table I costs evaluations x resamples (200 x 20000 took 9 s of a shared CPU).
+MAX_EVALS = 48
+MAX_BOOTSTRAP = 5000
+BootstrapQ = Query(default=2000, ge=10, le=MAX_BOOTSTRAP, description="bootstrap resamples")
 _tables: OrderedDict[tuple, pd.DataFrame] = OrderedDict()
 _lock = threading.Lock()
 
@@ -67,6 +71,10 @@ def _item(services: Services, ref: EvalRef) -> EvalItem:
 def _grouped(services: Services, eval_ids: list[str], bootstrap: int) -> tuple[pd.DataFrame, dict]:
     if not eval_ids:
         raise bad_request("choose at least one evaluation (eval=...)")
+    if len(set(eval_ids)) > MAX_EVALS:
+        raise bad_request(
+            f"{len(set(eval_ids))} evaluations asked; Table I compares at most {MAX_EVALS}"
+        )
     refs = [services.catalog.eval(e) for e in dict.fromkeys(eval_ids)]
     groups = group_replicas([_item(services, ref) for ref in refs])
     by_id = {ref.id: ref for ref in refs}
@@ -91,7 +99,7 @@ def _grouped(services: Services, eval_ids: list[str], bootstrap: int) -> tuple[p
 def compare_table(
     services: ServicesDep,
     eval: Annotated[list[str], EvalsQ] = [],  # noqa: A002, B006 (FastAPI copies defaults)
-    bootstrap: int = Query(default=2000, ge=10, le=20_000, description="bootstrap resamples"),
+    bootstrap: int = BootstrapQ,
 ) -> CompareTable:
     """The paper's Table I for these evaluations: per model (replicas grouped) the mean over
     replicas of the median E_uv and E_psi on visible frames, with 95% bootstrap CIs."""
@@ -121,7 +129,7 @@ def compare_table(
 def compare_plot(
     services: ServicesDep,
     eval: Annotated[list[str], EvalsQ] = [],  # noqa: A002, B006
-    bootstrap: int = Query(default=2000, ge=10, le=20_000),
+    bootstrap: int = BootstrapQ,
 ) -> Response:
     """The paper's point plot of Table I: median errors with their 95% CIs, one row per model."""
     table, _ = _grouped(services, eval, bootstrap)

@@ -22,6 +22,7 @@ router = APIRouter(tags=["evaluations"])
 _tables: OrderedDict[tuple[str, str], SampleTable] = OrderedDict()
 _plots: OrderedDict[tuple[str, str, str, str], bytes] = OrderedDict()
 _lock = threading.Lock()
+MAX_RANGES = 16  # filters per request: more than the filterable columns is never needed
 
 
 def sample_table(services: Services, ref: EvalRef) -> SampleTable:
@@ -90,6 +91,8 @@ def samples(
     table = sample_table(services, ref)
     if sort not in table.sortable:
         raise bad_request(f"cannot sort by {sort!r}; columns: {', '.join(table.sortable)}")
+    if len(range_) > MAX_RANGES:
+        raise bad_request(f"{len(range_)} range filters given; at most {MAX_RANGES}")
     allowed = (*FILTERABLE, "row", *(f"led_err_{k}" for k in table.led_names))
     ranges = {}
     for text in range_:

@@ -6,21 +6,25 @@ from fastapi import APIRouter
 from fastapi.responses import FileResponse
 
 from app.errors import not_found
+from app.paths import redact_paths
 from app.routers import ServicesDep
 from app.schemas import VideoJob, VideoRequest
 from app.services.video import Job, VideoOutput, render_frames, select_rows, write_video
+from app.state import Services
 
 router = APIRouter(tags=["videos"])
 
 
-def _job(job: Job) -> VideoJob:
+def _job(services: Services, job: Job) -> VideoJob:
     done = job.status == "done"
+    settings = services.settings
+    roots = {settings.data_dir: "data", settings.runs_dir: "runs", services.videos.root: "exports"}
     return VideoJob(
         id=job.id,
         status=job.status,  # type: ignore[arg-type]
         frames_done=job.frames_done,
         frames_total=job.frames_total,
-        error=job.error,
+        error=None if job.error is None else redact_paths(job.error, roots),
         mp4_url=f"/api/videos/{job.id}/video.mp4" if done else None,
         frames_url=f"/api/videos/{job.id}/frames.zip" if done else None,
     )
@@ -48,7 +52,7 @@ def start_video(services: ServicesDep, request: VideoRequest) -> VideoJob:
         images = render_frames(rec, rows, options, maps_for if request.checkpoint else None)
         return write_video(images, job.out_dir, request.fps, png=True, progress=progress)
 
-    return _job(services.videos.submit(len(rows), work))
+    return _job(services, services.videos.submit(len(rows), work))
 
 
 @router.get("/videos/{job_id}", response_model=VideoJob)
@@ -56,7 +60,7 @@ def get_video(services: ServicesDep, job_id: str) -> VideoJob:
     job = services.videos.get(job_id)
     if job is None:
         raise not_found(f"no video job {job_id!r}")
-    return _job(job)
+    return _job(services, job)
 
 
 def _file(services, job_id: str, name: str, media: str) -> FileResponse:

@@ -10,13 +10,20 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import logging
 import os
 import threading
+import time
 from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
 from app.services.inference import FrameMaps
+from ledpretext.fsio import OutputError, atomic_output
+
+log = logging.getLogger(__name__)
+# A temporary file older than this at start was left by a crash (a live writer takes milliseconds).
+STALE_TEMP_S = 60.0
 
 
 def file_key(path: Path) -> str:
@@ -47,12 +54,14 @@ class MapCache:
         self._memory: OrderedDict[str, FrameMaps] = OrderedDict()
         self.hits = 0
         self.misses = 0
+        self._write_lock = threading.Lock()  # one temporary file name per target and process
         self._scan()
 
     def _scan(self) -> None:
         """Adopt the files a previous run left, oldest use (mtime) first."""
         if not self.root.is_dir():
             return
+        self._remove_stale_temps()
         found = []
         for path in self.root.glob("*/*.npz"):
             with contextlib.suppress(OSError):
@@ -62,6 +71,15 @@ class MapCache:
             self._files[path] = size
             self._bytes += size
         self._evict()
+
+    def _remove_stale_temps(self) -> None:
+        """Temporary files of writes that a crash (or a full disk) interrupted."""
+        cutoff = time.time() - STALE_TEMP_S
+        for pattern in ("*/.*.partial", "*/.*.tmp"):
+            for path in self.root.glob(pattern):
+                with contextlib.suppress(OSError):
+                    if path.stat().st_mtime < cutoff:
+                        path.unlink()
 
     def path(self, key: str) -> Path:
         group, _, row = key.rpartition("/")
@@ -89,10 +107,16 @@ class MapCache:
             self._remember(key, maps)
         return maps
 
-    def put(self, key: str, maps: FrameMaps) -> None:
-        """Keep the maps in memory and write them to disk."""
+    def put(self, key: str, maps: FrameMaps) -> bool:
+        """Keep the maps in memory and write them to disk; False (logged) when the disk write
+        failed: the maps were computed, so the caller answers with them all the same."""
         self.remember(key, maps)
-        self.write(key, maps)
+        try:
+            self.write(key, maps)
+        except OutputError as exc:
+            log.warning("map cache: %s", exc)
+            return False
+        return True
 
     def remember(self, key: str, maps: FrameMaps) -> None:
         """Keep the maps in memory only; `write` them later to keep them across restarts."""
@@ -100,13 +124,12 @@ class MapCache:
             self._remember(key, maps)
 
     def write(self, key: str, maps: FrameMaps) -> None:
-        """Write the maps to disk (atomically: a reader never sees half a file)."""
+        """Write the maps to disk atomically (a reader never sees half a file, a failed write
+        leaves no temporary file); OutputError when the disk is full or read-only."""
         data = maps.to_bytes()
         path = self.path(key)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = path.with_name(f".{path.name}.{threading.get_ident()}.tmp")
-        tmp.write_bytes(data)
-        os.replace(tmp, path)
+        with self._write_lock, atomic_output(path) as tmp:
+            tmp.write_bytes(data)
         with self._lock:
             old = self._files.pop(path, 0)
             self._bytes += len(data) - old

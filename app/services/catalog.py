@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from app.paths import PathRefused, id_of, list_ids, resolve_id
+from app.paths import PathRefused, id_of, list_ids, resolve_id, within
 from app.services.cache import file_key
 from app.services.inference import LoadedModel, load
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
@@ -99,9 +99,8 @@ class Catalog:
     def recording_id_for(self, name: str) -> str | None:
         """The id of a recording an evaluation names (a path as given then, maybe relative)."""
         candidate = Path(name)
-        for base in ([candidate] if candidate.is_absolute() else [Path.cwd() / candidate]) + [
-            self.data_dir / candidate
-        ]:
+        # Relative names are taken from the data folder only, never the working directory.
+        for base in (self.data_dir / candidate,):
             found = id_of(self.data_dir, base)
             if found is not None and (self.data_dir / found).is_file():
                 return found
@@ -174,19 +173,23 @@ class Catalog:
 
     def _eval_ref(self, eval_id: str, folder: Path) -> EvalRef:
         summary: dict[str, Any] = {}
+        path = within(self.runs_dir, folder / "summary.json")  # a symlink out is not read
         with contextlib.suppress(OSError, ValueError):
-            summary = json.loads((folder / "summary.json").read_text())
+            if path is not None:
+                summary = json.loads(path.read_text())
+        if not isinstance(summary, dict):
+            summary = {}
         checkpoint = None
         given = summary.get("checkpoint")
         if isinstance(given, str):
-            for base in (Path(given), Path.cwd() / given, self.runs_dir / given):
+            for base in (self.runs_dir / given,):  # relative: from the runs folder only
                 found = id_of(self.runs_dir, base)
                 if found is not None and (self.runs_dir / found).is_file():
                     checkpoint = found
                     break
         if checkpoint is None:  # evaluations live in <run>/eval/<split>: try the run's best
             best = folder.parent.parent / "best.safetensors"
-            if best.is_file():
+            if within(self.runs_dir, best) is not None and best.is_file():
                 checkpoint = id_of(self.runs_dir, best)
         return EvalRef(eval_id, folder, summary, checkpoint)
 

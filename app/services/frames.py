@@ -23,6 +23,7 @@ from app.services.catalog import Catalog, finite_or_none
 from app.services.inference import FrameMaps
 from app.services.overlay import TruthMarks, ViewOptions, draw_view, truth_of
 from ledpretext.errors import RecordingError
+from ledpretext.fsio import OutputError
 from ledpretext.recording import Recording
 
 log = logging.getLogger(__name__)
@@ -159,7 +160,7 @@ class FrameService:
         """A deferred disk write: after the response, a failure can only be logged."""
         try:
             self.cache.write(key, maps)
-        except OSError as exc:
+        except (OSError, OutputError) as exc:
             log.warning("map cache: could not write %s: %s", key, exc)
 
     def maps_many(

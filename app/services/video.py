@@ -179,6 +179,8 @@ class VideoJobs:
             job.error = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
             job.status = "failed"
             traceback.print_exc()
+            # A full disk leaves a half-written MP4 or zip: nothing of a failed export stays.
+            shutil.rmtree(job.out_dir, ignore_errors=True)
 
     def get(self, job_id: str) -> Job | None:
         if not JOB_ID.match(job_id):
