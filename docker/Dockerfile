@@ -22,7 +22,7 @@ COPY pyproject.toml README.md ./
 RUN pip install "torch==${TORCH_VERSION}" --index-url "${TORCH_INDEX_URL}" \
     && mkdir -p ledpretext app \
     && touch ledpretext/__init__.py app/__init__.py \
-    && pip install ".[fast]" \
+    && pip install "/opt/ledpretext[fast]" \
     && pip uninstall -y ledpretext \
     && rm -rf ledpretext app build
 
