@@ -43,6 +43,7 @@ def atomic_output(path: str | Path, *, make_parents: bool = True) -> Iterator[Pa
     elif not path.parent.is_dir():
         raise OutputError(f"the folder {path.parent} does not exist", path)
     tmp = temp_path(path)
+    _remove_stale(path)
     try:
         yield tmp
         _fsync(tmp)
@@ -79,9 +80,9 @@ def output_error(exc: OSError, path: Path) -> OutputError:
 def refuse_input_as_output(inputs: Iterable[str | Path], output: str | Path, field: str) -> None:
     """ConfigError naming `field` when `output` is (or resolves to) one of the command's inputs,
     before anything is read: writing it would destroy the input."""
-    out = Path(output).resolve()
+    out = _resolve(output, field)
     for source in inputs:
-        src = Path(source).resolve()
+        src = _resolve(source, field)
         if out == src or (src.is_dir() and src in out.parents):
             raise ConfigError(f"the output {output} would overwrite the input {source}", field)
         with contextlib.suppress(OSError):
@@ -95,6 +96,36 @@ def check_output_folder(output: str | Path, field: str) -> None:
     folder = Path(output).parent
     if not folder.is_dir():
         raise ConfigError(f"the folder {folder} does not exist", field)
+
+
+def _remove_stale(path: Path) -> None:
+    """Remove temporary siblings of `path` left by writers that were killed (their process is
+    gone); a live writer's file stays."""
+    for old in path.parent.glob(f".{_glob_escape(path.name)}.*.partial"):
+        pid = old.name[len(path.name) + 2 : -len(".partial")]
+        if pid.isdigit() and not _alive(int(pid)):
+            _remove(old)
+
+
+def _glob_escape(name: str) -> str:
+    return "".join(f"[{c}]" if c in "*?[" else c for c in name)
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # another user's process
+        return True
+    return True
+
+
+def _resolve(path: str | Path, field: str) -> Path:
+    try:
+        return Path(path).resolve()
+    except RuntimeError as exc:  # Python 3.11 raises this for a symlink loop
+        raise ConfigError(f"{path}: a symlink loop", field) from exc
 
 
 def _fsync(path: Path) -> None:

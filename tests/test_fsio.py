@@ -57,3 +57,13 @@ def test_an_output_that_is_an_input_is_refused(tmp_path: Path) -> None:
     with pytest.raises(ConfigError, match="does not exist"):
         check_output_folder(tmp_path / "missing" / "out.mcap", "output")
     check_output_folder(tmp_path / "out.mcap", "output")
+
+
+def test_a_killed_writers_temporary_file_is_removed_by_the_next_write(tmp_path: Path) -> None:
+    target = tmp_path / "rec.mcap"
+    dead = tmp_path / ".rec.mcap.999999999.partial"  # no such process
+    dead.write_bytes(b"half")
+    live = temp_path(target).with_name(".rec.mcap.1.partial")  # pid 1 is always alive
+    live.write_bytes(b"writing")
+    write_text(target, "done")
+    assert not dead.exists() and live.exists() and target.read_text() == "done"
