@@ -8,10 +8,11 @@ header. The optimizer state for resuming sits beside it in a `*.optim.pt` file t
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
-import os
 import signal
 import threading
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,6 +24,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 
 from ledpretext.errors import CheckpointError
+from ledpretext.fsio import atomic_output
 from ledpretext.robots import DescriptionError, RobotDescription
 
 FORMAT = "ledpretext.checkpoint/1"
@@ -50,9 +52,9 @@ def save_checkpoint(
     metrics: dict[str, Any] | None = None,
     provenance: dict[str, Any] | None = None,
 ) -> Path:
-    """Write atomically (temp file + rename), so a crash never leaves a half-written checkpoint."""
+    """Write atomically (temp file, fsync, rename), so a crash or a full disk never leaves a
+    half-written checkpoint; a write failure is one OutputError line naming `path`."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     header = {
         "format": FORMAT,
         "config": json.dumps(config),
@@ -62,9 +64,13 @@ def save_checkpoint(
         "provenance": json.dumps(provenance or {}, default=_json_default),
     }
     tensors = {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()}
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata=header)
-    os.replace(tmp, path)
+    with atomic_output(path) as tmp:
+        try:
+            save_file(tensors, str(tmp), metadata=header)
+        except OSError:
+            raise
+        except Exception as exc:  # safetensors reports a full disk as its own error type
+            raise OSError(_errno_of(exc), str(exc).splitlines()[0] if str(exc) else "") from exc
     return path
 
 
@@ -124,10 +130,19 @@ def check_led_layout(ckpt: Checkpoint, robot: RobotDescription, recording: Path 
 
 
 def save_optimizer(path: Path, optimizer: torch.optim.Optimizer, extra: dict[str, Any]) -> None:
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save({"optimizer": optimizer.state_dict(), **extra}, tmp)
-    os.replace(tmp, path)
+    """Write the optimizer state (and `extra`) atomically, as `save_checkpoint` writes weights."""
+    with atomic_output(path) as tmp:
+        try:
+            torch.save({"optimizer": optimizer.state_dict(), **extra}, tmp)
+        except RuntimeError as exc:  # torch's zip writer reports a full disk as RuntimeError
+            raise OSError(_errno_of(exc), str(exc).splitlines()[0] if str(exc) else "") from exc
+
+
+def _errno_of(exc: Exception) -> int:
+    """ENOSPC when a library's own error text says the disk is full, else EIO."""
+    text = str(exc).lower()
+    full = "no space" in text or "disk full" in text or "enospc" in text or "errno 28" in text
+    return errno.ENOSPC if full else errno.EIO
 
 
 @contextlib.contextmanager
@@ -162,12 +177,32 @@ def deferred_termination(
 
 
 def load_optimizer(path: Path) -> dict[str, Any]:
+    """The state `save_optimizer` wrote. Loaded with `weights_only=True`, so a pickle that would
+    run code (or any other object) is refused, not executed; every failure is one line."""
     if not Path(path).is_file():
         raise CheckpointError("cannot resume: the optimizer state is missing", path)
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise CheckpointError(f"cannot read optimizer state: {exc}", path) from exc
+        with warnings.catch_warnings():  # torch warns about pickle protocols of foreign files
+            warnings.simplefilter("ignore")
+            state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for foreign files
+        raise CheckpointError(
+            "cannot resume: not an optimizer state written by `ledpretext train` (a pickle of "
+            "other objects or a corrupt file; it is never unpickled as code)",
+            path,
+        ) from exc
+    if not (
+        isinstance(state, dict)
+        and isinstance(state.get("optimizer"), dict)
+        and isinstance(state.get("generator"), torch.Tensor)
+        and isinstance(state.get("epoch"), int)
+    ):
+        raise CheckpointError(
+            "cannot resume: not an optimizer state written by `ledpretext train` (expected "
+            "optimizer, generator and epoch entries)",
+            path,
+        )
+    return state
 
 
 def _json_default(value: Any) -> Any:

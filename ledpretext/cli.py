@@ -5,10 +5,14 @@ User errors (bad files, bad configs) print one line and exit with code 2, never 
 
 from __future__ import annotations
 
+import errno
 import functools
 import json
+import sqlite3
+import struct
 import sys
 import warnings
+import zlib
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -37,10 +41,14 @@ def synth(
     The renderer's truth per frame (and what any injected fault changed) goes beside it as
     <stem>.truth.parquet.
     """
-    from ledpretext.synth import generate, truth_path
+    from ledpretext.synth import generate, truth_path, write_truth
 
     truth = generate(config, out)
-    truth.to_parquet(truth_path(out), index=False)
+    try:
+        write_truth(truth, out)
+    except BaseException:
+        Path(out).unlink(missing_ok=True)  # a recording without its truth is not the output asked
+        raise
     visible = float(truth["visible"].mean()) if len(truth) else 0.0
     print(f"wrote {out}: {len(truth)} frame rows, {visible:.1%} with the peer visible")
     print(f"wrote {truth_path(out)}: the truth per frame row")
@@ -72,6 +80,7 @@ def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> 
         exclude: Exclusion list of frames and LED labels to leave out of training and
             validation (as `ledpretext audit-export` writes it; same as --data.exclude).
     """
+    from ledpretext.config import check_exclusion_list
     from ledpretext.data import read_exclusions
     from ledpretext.train import checked_plans
     from ledpretext.train import train as run_training
@@ -79,6 +88,7 @@ def train(config: Annotated[TrainConfig, Flat], exclude: Path | None = None) -> 
     if exclude is not None:
         config.data.exclude = exclude
     if config.data.exclude is not None:
+        check_exclusion_list(config.data.exclude)
         listed = read_exclusions(config.data.exclude)
         names = sorted({name for name, _, _ in listed})
         frames = sum(not led for _, _, led in listed)
@@ -158,13 +168,16 @@ def audit_export(
             label; the frame still trains P, the heading and the other LEDs).
     """
     from ledpretext.audit import AuditStore, ExclusionRule, write_exclusion_list
-    from ledpretext.errors import ConfigError
+    from ledpretext.fsio import check_output_folder, refuse_input_as_output
 
     if not Path(store).is_file():
         raise ConfigError(f"no audit store at {store}: run `ledpretext audit` first", "store")
+    refuse_input_as_output([store, recording], out, "out")
+    check_output_folder(out, "out")
     rule = ExclusionRule(mode, min_score, kinds, include_unsure, per_led=not whole_frames)
     name = Path(recording).name
-    entries = AuditStore(store).exclusion_entries(name, rule)
+    # Read-only: an export must never create tables in (or a WAL journal mode on) the store.
+    entries = AuditStore(store, read_only=True).exclusion_entries(name, rule)
     write_exclusion_list(
         out, [(name, r, led) for r, led in entries], [f"{name}: {rule.describe()}"]
     )
@@ -260,8 +273,11 @@ def with_config_file(
         path = Path(rest[1])
         try:
             data = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise ConfigError(f"cannot read {path}: {exc}", field="--config-file") from exc
+        except (OSError, ValueError, RecursionError) as exc:  # RecursionError: nested too deep
+            raise ConfigError(
+                f"cannot read {path}: {_first_line(str(exc)) or type(exc).__name__}",
+                field="--config-file",
+            ) from exc
         config = from_dict(CONFIG_FILES[command], data)
         rest = rest[2:]
     recipe = _flag_value(rest, "--recipe")
@@ -293,6 +309,37 @@ def _one_line_warning(message, category, filename, lineno, file=None, line=None)
     print(f"warning: {message}", file=file or sys.stderr)
 
 
+# Errors a file's content (not the code) causes while it is decoded: bad text, JSON or
+# compressed data, a truncated binary structure.
+DECODING_ERRORS: tuple[type[Exception], ...] = (
+    UnicodeError,
+    json.JSONDecodeError,
+    struct.error,
+    zlib.error,
+    EOFError,
+)
+
+
+def boundary_message(exc: BaseException) -> str:
+    """One line for an error no library code turned into a LedpretextError."""
+    if isinstance(exc, OSError):
+        name = exc.filename if exc.filename is not None else None
+        where = f"{name}: " if name is not None else ""
+        if exc.errno == errno.ENOSPC:
+            return f"{where}no space left on device" + (" writing it" if where else "")
+        if exc.errno in (errno.EACCES, errno.EPERM, errno.EROFS):
+            return f"{where}not allowed (permission denied or read-only)"
+        return f"{where}{exc.strerror or _first_line(str(exc)) or type(exc).__name__}"
+    if isinstance(exc, sqlite3.Error):
+        return f"SQLite error: {_first_line(str(exc)) or type(exc).__name__}"
+    return f"cannot decode an input file ({type(exc).__name__}: {_first_line(str(exc))})"
+
+
+def _first_line(text: str) -> str:
+    """The first non-empty line: third-party messages (torch's, SQLite's) run to several."""
+    return next((line.strip() for line in text.splitlines() if line.strip()), "")
+
+
 def main(argv: list[str] | None = None, commands: dict[str, Callable[..., Any]] = COMMANDS) -> int:
     """Run one sub-command of `commands` (the dashboard's `app.cli` adds serve and render-video)."""
     warnings.showwarning = _one_line_warning
@@ -300,7 +347,18 @@ def main(argv: list[str] | None = None, commands: dict[str, Callable[..., Any]] 
         commands, args = with_config_file(list(sys.argv[1:] if argv is None else argv), commands)
         tyro.extras.subcommand_cli_from_dict(commands, args=args, prog="ledpretext")
     except LedpretextError as err:
-        print(f"ledpretext: error: {err}", file=sys.stderr)
+        print(f"ledpretext: error: {_first_line(str(err))}", file=sys.stderr)
+        return 2
+    except (OSError, sqlite3.Error, *DECODING_ERRORS) as exc:
+        # The safety net: the library raises its own errors naming the file where it can.
+        print(f"ledpretext: error: {boundary_message(exc)}", file=sys.stderr)
+        return 2
+    except RuntimeError as exc:
+        # Python 3.11's Path.resolve() raises RuntimeError("Symlink loop from ...") (3.13: OSError).
+        if not str(exc).startswith("Symlink loop from "):
+            raise
+        where = str(exc).removeprefix("Symlink loop from ").strip("'\"")
+        print(f"ledpretext: error: {where}: a symlink loop (it points to itself)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("ledpretext: interrupted", file=sys.stderr)

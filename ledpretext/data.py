@@ -167,10 +167,15 @@ def read_exclusions(path: Path | None) -> set[tuple[str, int, str]]:
         return set()
     out: set[tuple[str, int, str]] = set()
     try:
-        lines = Path(path).read_text().splitlines()
+        lines = Path(path).read_text(encoding="utf-8").splitlines()
     except OSError as exc:
         raise ConfigError(
-            f"cannot read exclusion list {path}: {exc}", field="data.exclude"
+            f"cannot read exclusion list {path}: {exc.strerror or exc}", field="data.exclude"
+        ) from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"exclusion list {path} is not a text file (UTF-8 lines 'recording,row[,led]')",
+            field="data.exclude",
         ) from exc
     for number, line in enumerate(lines, 1):
         line = line.strip()

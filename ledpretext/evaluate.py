@@ -18,9 +18,11 @@ import pandas as pd
 from ledpretext.augment import mirror_permutation_for
 from ledpretext.baselines import DummyMean
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
+from ledpretext.config import Range, check_device, check_range
 from ledpretext.configio import from_dict
 from ledpretext.data import DataConfig, FrameSet, Split, load_frames, split_rows
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
+from ledpretext.fsio import atomic_output, output_error, write_text
 from ledpretext.metrics import heading_error, position_error, summarize
 from ledpretext.predictor import Backend, Predictor, resolve_device
 from ledpretext.recording import Recording
@@ -38,15 +40,16 @@ class EvalConfig:
     # Test-time flip: also read each frame mirrored and average the two readouts (off for the
     # paper's numbers; docs/method.md, "Readouts"). Default folder <run>/eval/<split>_flip.
     flip_tta: bool = False
-    bootstrap: int = 2000  # bootstrap resamples for the 95% confidence intervals
-    device: str = "auto"
+    bootstrap: int = 2000  # bootstrap resamples for the 95% confidence intervals, 1..100000
+    device: str = "auto"  # "auto" (cuda if available), "cpu", "cuda", "cuda:N" or "mps"
     # Inference backend (ledpretext.predictor): "auto" takes the fastest that agrees with torch.
     backend: Backend = "auto"
     progress: bool = True
 
     def validate(self) -> None:
-        if self.bootstrap < 1:
-            raise ConfigError(f"must be >= 1, got {self.bootstrap}", field="bootstrap")
+        # 100000 resamples of a large test split already take minutes; more is a typo.
+        check_range("bootstrap", self.bootstrap, Range(1, 100_000, integer=True))
+        check_device(self.device)
 
 
 def per_sample_table(
@@ -208,9 +211,17 @@ def dummy_mean_table(train: FrameSet, test: FrameSet, led_names: Sequence[str]) 
 
 
 def write_results(out_dir: Path, table: pd.DataFrame, summary: dict) -> None:
-    out_dir.mkdir(parents=True, exist_ok=True)
-    table.to_parquet(out_dir / "per_sample.parquet", index=False)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=_jsonable))
+    """Both files atomically, the table first: a listed summary.json always has its table, and
+    a full disk leaves neither a 0-byte nor a cut file (one OutputError line instead)."""
+    text = json.dumps(summary, indent=2, default=_jsonable)  # before any file is touched
+    stale = out_dir / "summary.json"  # an earlier run's: it must not pair with a new table
+    try:
+        stale.unlink(missing_ok=True)
+    except OSError as exc:
+        raise output_error(exc, stale) from exc
+    with atomic_output(out_dir / "per_sample.parquet") as tmp:
+        table.to_parquet(tmp, index=False)
+    write_text(out_dir / "summary.json", text)
 
 
 def _jsonable(value):
@@ -286,8 +297,12 @@ def point_plot(table: pd.DataFrame, path: Path | BinaryIO) -> Path | BinaryIO:
     axes[0].set_yticks(y, table["model"])
     fig.suptitle("Median errors on visible test samples (95% CI)", fontsize=10)
     fig.tight_layout()
-    if isinstance(path, Path):
-        path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120, format="png")
-    plt.close(fig)
+    try:
+        if isinstance(path, Path):
+            with atomic_output(path) as tmp:
+                fig.savefig(tmp, dpi=120, format="png")
+        else:
+            fig.savefig(path, dpi=120, format="png")
+    finally:
+        plt.close(fig)
     return path

@@ -43,6 +43,7 @@ from ledpretext.data import (
     split_rows,
 )
 from ledpretext.errors import CheckpointError, ConfigError, RecordingError
+from ledpretext.fsio import output_error, write_text
 from ledpretext.losses import pretext_loss, upperbound_loss
 from ledpretext.metrics import heading_error, position_error
 from ledpretext.model import LedFCN, ModelOutput, build_model
@@ -66,12 +67,19 @@ def train(config: TrainConfig, *, stop_after: int | None = None) -> Path:
     if config.threads:
         torch.set_num_threads(config.threads)
     device = resolve_device(config.device)
-    run_dir = Path(config.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    progress = ProgressLog(run_dir, sum(p.config.optim.epochs for p in plans))
-    progress.phase("loading")
+    # The recordings are opened and checked before the run folder is touched: a bad one leaves
+    # no folder or progress file that looks like a run (frames are decoded later, "loading").
     recordings = [Recording.open(p) for p in config.data.all_recordings()]
     robot = check_data(config, recordings)
+    run_dir = Path(config.run_dir)
+    if config.resume and (run_dir / "stages.json").exists():
+        _check_resumable(run_dir, StageLog.load(run_dir, plans))
+    try:
+        run_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise output_error(exc, run_dir) from exc
+    progress = ProgressLog(run_dir, sum(p.config.optim.epochs for p in plans))
+    progress.phase("loading")
     for plan in plans:
         plan.config.model.n_leds = len(robot.leds)  # the recordings' LED count
     _write_json(run_dir / "config.json", to_dict(config))
@@ -102,7 +110,7 @@ def checked_plans(config: TrainConfig) -> list[StagePlan]:
             plan.config.validate()
         except ConfigError as exc:
             raise ConfigError(
-                f"stage {plan.name}: {exc.field}: {exc.problem}" if exc.field else exc.problem,
+                f"stage {plan.name}: {exc.problem}",  # the problem already names its field
                 field="stage",
             ) from exc
     return plans
@@ -697,8 +705,26 @@ def _resume(
             "resume, or from a saved epoch with init_from",
             run_dir / "last.optim.pt",
         )
-    optimizer.load_state_dict(state["optimizer"])
-    generator.set_state(state["generator"])
+    try:
+        optimizer.load_state_dict(state["optimizer"])
+        generator.set_state(state["generator"])
+    except (KeyError, ValueError, RuntimeError, TypeError) as exc:
+        raise CheckpointError(
+            "cannot resume: the optimizer state does not fit this model and optimizer",
+            run_dir / "last.optim.pt",
+        ) from exc
+
+
+def _check_resumable(run_dir: Path, log: StageLog) -> None:
+    """The files `_resume` reads, read before the run folder is written: a broken one fails the
+    resume in one line and leaves the run as it was (config.json, progress.json untouched)."""
+    try:
+        started = any(int(stage["done"]) > 0 for stage in log.data["stages"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise CheckpointError(f"cannot resume: malformed stage record ({exc})", log.path) from exc
+    if started:
+        load_checkpoint(run_dir / "last.safetensors")
+        load_optimizer(run_dir / "last.optim.pt")
 
 
 @deferred_termination()  # a fresh hold on every call (contextlib's context decorator)
@@ -732,8 +758,12 @@ def _save(
 
 
 def _log_epoch(run_dir: Path, stats: dict[str, Any], epochs: int) -> None:
-    with open(run_dir / "metrics.jsonl", "a") as f:
-        f.write(json.dumps(stats) + "\n")
+    path = run_dir / "metrics.jsonl"
+    try:
+        with open(path, "a") as f:
+            f.write(json.dumps(stats) + "\n")
+    except OSError as exc:
+        raise output_error(exc, path) from exc
     # One line per epoch on stdout too: a run's log (a dashboard job's log file) tells its story.
     shown = ("train_loss", "val_loss", "val_loss_calibrated", "val_E_uv_px640", "val_E_psi_deg",
              "lr", "seconds")  # fmt: skip
@@ -742,9 +772,7 @@ def _log_epoch(run_dir: Path, stats: dict[str, Any], epochs: int) -> None:
 
 
 def _write_json(path: Path, data: Any) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(data, indent=2))
-    tmp.replace(path)
+    write_text(path, json.dumps(data, indent=2))
 
 
 # --- checks before any frame is decoded ---

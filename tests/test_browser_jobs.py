@@ -120,7 +120,7 @@ def test_the_train_form_refuses_a_bad_value_next_to_its_field(page, server) -> N
     page.click("#train-form [data-role='launch']")
     page.wait_for_selector("#train-form[data-result='refused']")
     error = page.inner_text("#train-form .field[data-field='optim.epochs'] .field-error")
-    assert "must be >= 1, got -1" in error
+    assert "got -1" in error and "1, 10000" in error  # the range, and the value given
     assert page.get_attribute("#train-form", "data-error-field") == "optim.epochs"
     assert services.jobs.list() == []  # refused before a job existed
     page.locator("#train-form .field[data-field='optim.epochs']").scroll_into_view_if_needed()

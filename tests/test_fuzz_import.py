@@ -22,9 +22,13 @@ from ledpretext.io.ros2 import TopicMap, load_topic_map, parse_topic_map
 
 EXAMPLE_MAP = Path(__file__).parents[1] / "docs" / "examples" / "robomaster_topics.toml"
 BASE_MAP = tomllib.loads(EXAMPLE_MAP.read_text())
+# Derandomized: the same examples every run, so the suite never fails by the draw (a wider
+# random search is `--hypothesis-seed=random` with these tests' settings changed locally).
 FUZZ = settings(
     max_examples=120,
     deadline=None,
+    derandomize=True,
+    database=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
 

@@ -331,9 +331,11 @@ def test_the_train_form_is_generated_from_train_config() -> None:
     # What the launcher decides is not in the form.
     for hidden in ("run_dir", "resume", "progress", "model.n_leds"):
         assert hidden not in fields
-    assert {f.path for f in eval_form()} == {
-        "checkpoint", "recordings", "split", "refine", "flip_tta", "bootstrap", "device",
+    evals = {f.path: f for f in eval_form()}
+    assert set(evals) == {
+        "checkpoint", "recordings", "split", "refine", "flip_tta", "bootstrap", "device", "backend",
     }  # fmt: skip
+    assert evals["backend"].kind == "choice" and "onnxruntime" in evals["backend"].choices
 
 
 @pytest.fixture

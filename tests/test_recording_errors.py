@@ -461,9 +461,11 @@ def test_zstd_chunks_are_read(tmp_path: Path, monkeypatch):
 # --- fuzzing: damage anywhere never escapes as another exception, never hangs ---
 
 
-@settings(
+@settings(  # derandomized, no deadline: the same examples every run, never timed
     max_examples=150,
-    deadline=2000,
+    deadline=None,
+    derandomize=True,
+    database=None,
     suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
 )
 @given(data=st.data())

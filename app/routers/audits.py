@@ -8,6 +8,7 @@ runs folder's SQLite store; this router reads them, stores reviews, and writes e
 from __future__ import annotations
 
 import datetime
+import urllib.parse
 from pathlib import Path
 from typing import Annotated
 
@@ -234,7 +235,7 @@ def _exclusion_file(services: Services, file_id: str) -> ExclusionFile:
         led_labels=sum(bool(led) for _, _, led in entries),
         recordings=sorted({name for name, _, _ in entries}),
         modified=stamp.isoformat(timespec="seconds").replace("+00:00", "Z"),
-        download_url=f"/api/audit/exclusions/download?id={file_id}",
+        download_url=f"/api/audit/exclusions/download?id={urllib.parse.quote(file_id)}",
     )
 
 

@@ -17,6 +17,8 @@ from __future__ import annotations
 from collections.abc import Iterable, Sequence
 from pathlib import Path
 
+from ledpretext.fsio import write_text
+
 HEADER = "recording,row,led"
 
 
@@ -47,10 +49,5 @@ def write_exclusion_list(
     entries: Iterable[tuple[str, int] | tuple[str, int, str]],
     comments: Sequence[str] = (),
 ) -> Path:
-    """Write the list (atomically: a temp file renamed) and return its path."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(format_exclusion_list(entries, comments))
-    tmp.replace(path)
-    return path
+    """Write the list (atomically: a temp file fsynced and renamed) and return its path."""
+    return write_text(path, format_exclusion_list(entries, comments))

@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from ledpretext.augment import mirror_permutation_for
 from ledpretext.checkpoint import Checkpoint, check_led_layout, load_checkpoint
+from ledpretext.config import check_exclusion_list
 from ledpretext.configio import from_dict
 from ledpretext.data import DataConfig, read_exclusions, split_index
 from ledpretext.errors import ConfigError, LedpretextError
@@ -71,6 +72,7 @@ def trained_rows(ckpt: Checkpoint, rec: Recording) -> TrainedRows:
     note = "training split recomputed from the checkpoint's data config"
     if data.exclude is not None:
         try:
+            check_exclusion_list(data.exclude)  # a binary file: ConfigError, not a decode error
             excluded = read_exclusions(data.exclude)
         except ConfigError:
             note += f"; its exclusion list {data.exclude} is not readable here (ignored)"

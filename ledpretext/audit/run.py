@@ -21,10 +21,30 @@ import pandas as pd
 from ledpretext.audit import datafaults, leds, mocap, projection
 from ledpretext.audit.findings import Finding
 from ledpretext.audit.store import AuditStore, now_utc
+from ledpretext.config import SEEDS, Range, check_device, check_ranges
 from ledpretext.configio import to_dict
 from ledpretext.errors import ConfigError
 from ledpretext.recording import Recording
 from ledpretext.robots import CameraIntrinsics, LedSpec
+
+# Bounds of AuditConfig's numeric fields (led_max_offset_radii may be inf: "anywhere"), far
+# beyond useful values but refusing NaN, inf and sizes that would exhaust the machine.
+AUDIT_RANGES: dict[str, Range] = {
+    "max_speed_m_s": Range(0, 1000, low_open=True),
+    "max_yaw_rate_deg_s": Range(0, 100_000, low_open=True),
+    "offset_max_ms": Range(0, 60_000, low_open=True),
+    "offset_step_ms": Range(0, 60_000, low_open=True),
+    "offset_tolerance_ms": Range(0, 60_000, low_open=True),
+    "min_offset_ms": Range(0, 60_000),
+    "led_presence_quantile": Range(0, 1),
+    "min_posterior": Range(0, 1),
+    "min_presence_auc": Range(0, 1),
+    "min_calibration_offset": Range(0, 1),
+    "occlusion_threshold": Range(0, 10, low_open=True),
+    "bootstrap": Range(10, 100_000, integer=True),
+    "seed": SEEDS,
+    "batch_size": Range(1, 4096, integer=True),
+}
 
 
 @dataclass
@@ -77,6 +97,8 @@ class AuditConfig:
         for path in self.checkpoint:
             if not Path(path).is_file():
                 raise ConfigError(f"no such checkpoint: {path}", field="checkpoint")
+        check_ranges(AUDIT_RANGES, self)
+        check_device(self.device)
         checks = [
             ("max_speed_m_s", self.max_speed_m_s > 0),
             ("max_yaw_rate_deg_s", self.max_yaw_rate_deg_s > 0),
@@ -87,7 +109,9 @@ class AuditConfig:
             ("batch_size", self.batch_size >= 1),
             ("led_presence_quantile", 0 <= self.led_presence_quantile < 1),
             ("led_max_angle_deg", 0 < self.led_max_angle_deg <= 180),
-            ("led_max_offset_radii", self.led_max_offset_radii > 0),
+            ("led_max_offset_radii", self.led_max_offset_radii > 0),  # NaN fails too; inf is fine
+            # The offset grid has 2 x max / step points: a million is already slow.
+            ("offset_step_ms", self.offset_max_ms / self.offset_step_ms <= 500_000),
             ("min_posterior", 0.5 <= self.min_posterior < 1),
             ("occlusion_threshold", self.occlusion_threshold > 0),
         ]
@@ -308,8 +332,10 @@ def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
     if not Path(recording).is_file():
         raise ConfigError(f"no such recording: {recording}", field="recording")
     config.validate()
+    store = AuditStore(config.store)
     started = now_utc()
     with Recording.open(recording) as rec:
+        store.check()  # a store that is not SQLite fails now, not after the whole audit
         predictions: pd.DataFrame | None = None
         notes: list[str] = []
         if config.checkpoint:
@@ -323,7 +349,6 @@ def run_audit(recording: Path, config: AuditConfig) -> tuple[int, AuditResult]:
             )
         result = audit_recording(rec, predictions, config)
     result.summary["checkpoint_notes"] = notes
-    store = AuditStore(config.store)
     run_id = store.save_run(
         Path(recording),
         result.findings,

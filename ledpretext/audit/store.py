@@ -14,7 +14,7 @@ import json
 import math
 import sqlite3
 from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Literal
@@ -164,10 +164,17 @@ class ExclusionRule:
 
 @dataclass
 class AuditStore:
-    """The audit tables of one SQLite file (created on first use)."""
+    """The audit tables of one SQLite file (created on first use, unless `read_only`).
+
+    Every SQLite failure (not a database, corrupt, disk full, locked too long) becomes one
+    ConfigError line naming the file; a read-only store is never created or changed.
+    """
 
     path: Path
     timeout_s: float = 10.0
+    # Open for reading only (`audit-export`): a missing, empty or foreign file is an error, and
+    # neither the schema nor the WAL journal mode is written into it.
+    read_only: bool = False
     _ready: bool = field(default=False, init=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -176,30 +183,83 @@ class AuditStore:
     @contextmanager
     def connect(self) -> Iterator[sqlite3.Connection]:
         """One connection for one use: committed on success, rolled back on error, then closed."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        conn = self._open()
         try:
-            conn = sqlite3.connect(self.path, timeout=self.timeout_s)
-        except sqlite3.Error as exc:
-            raise ConfigError(f"cannot open the store: {exc}", path=self.path) from exc
-        conn.row_factory = sqlite3.Row
-        try:
-            conn.execute(f"PRAGMA busy_timeout = {int(self.timeout_s * 1000)}")
-            conn.execute("PRAGMA journal_mode = WAL")
-            conn.execute("PRAGMA foreign_keys = ON")
-            if not self._ready:
-                conn.executescript(_SCHEMA)
-                conn.execute(
-                    "INSERT OR IGNORE INTO audit_meta (key, value) VALUES ('schema_version', ?)",
-                    (SCHEMA_VERSION,),
-                )
-                self._ready = True
+            self._prepare(conn)
             yield conn
             conn.commit()
+        except sqlite3.Error as exc:
+            _rollback(conn)
+            raise store_error(exc, self.path) from exc
         except BaseException:
-            conn.rollback()
+            _rollback(conn)
             raise
         finally:
             conn.close()
+
+    def check(self) -> None:
+        """StoreError now if an existing, non-empty file is not SQLite; writes nothing (a
+        missing or empty store is created on first use, as ever)."""
+        if not self.path.is_file() or self.path.stat().st_size == 0:
+            return
+        reader = AuditStore(self.path, self.timeout_s, read_only=True)
+        conn = reader._open()
+        try:
+            conn.execute("SELECT name FROM sqlite_master").fetchall()
+        except sqlite3.Error as exc:
+            raise store_error(exc, self.path) from exc
+        finally:
+            conn.close()
+
+    def _open(self) -> sqlite3.Connection:
+        try:
+            if self.read_only:
+                if not self.path.is_file():
+                    raise StoreError("no audit store at this path", path=self.path)
+                uri = f"{self.path.resolve().as_uri()}?mode=ro"
+                conn = sqlite3.connect(uri, timeout=self.timeout_s, uri=True)
+            else:
+                if self.path.exists() and not self.path.is_file():
+                    # a device or a folder: SQLite would put its journal beside it (/dev/null)
+                    raise StoreError("not a regular file", path=self.path)
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                conn = sqlite3.connect(self.path, timeout=self.timeout_s)
+        except OSError as exc:
+            raise StoreError(
+                f"cannot open the store: {exc.strerror or exc}", path=self.path
+            ) from exc
+        except sqlite3.Error as exc:
+            raise store_error(exc, self.path) from exc
+        conn.row_factory = sqlite3.Row
+        return conn
+
+    def _prepare(self, conn: sqlite3.Connection) -> None:
+        """The connection's settings, and the schema on first use; a read-only store must
+        already hold the tables."""
+        conn.execute(f"PRAGMA busy_timeout = {int(self.timeout_s * 1000)}")
+        if self.read_only:
+            if self._ready:
+                return
+            names = {
+                row[0]
+                for row in conn.execute("SELECT name FROM sqlite_master WHERE type = 'table'")
+            }
+            if "audit_run" not in names:  # also an empty file: SQLite reads it as no tables
+                raise StoreError(
+                    "not an audit store (no audit tables): run `ledpretext audit` first",
+                    path=self.path,
+                )
+            self._ready = True
+            return
+        conn.execute("PRAGMA journal_mode = WAL")
+        conn.execute("PRAGMA foreign_keys = ON")  # per connection: ON DELETE CASCADE needs it
+        if not self._ready:
+            conn.executescript(_SCHEMA)
+            conn.execute(
+                "INSERT OR IGNORE INTO audit_meta (key, value) VALUES ('schema_version', ?)",
+                (SCHEMA_VERSION,),
+            )
+            self._ready = True
 
     # --- runs ---
 
@@ -425,6 +485,29 @@ class AuditStore:
             entries.add((int(hit["row"]), str(hit["subject"]) if label else ""))
         frames = {row for row, led in entries if not led}
         return sorted(e for e in entries if not e[1] or e[0] not in frames)
+
+
+class StoreError(ConfigError):
+    """The store's file cannot be used: not SQLite, corrupt, full disk, locked too long. A
+    ConfigError (the CLI's --store is at fault), its own class so a server can tell it apart."""
+
+
+def store_error(exc: sqlite3.Error, path: Path) -> StoreError:
+    """One line for an SQLite failure on the store at `path`."""
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    if isinstance(exc, sqlite3.DatabaseError) and "not a database" in text:
+        return StoreError("not an SQLite database (file is not a database)", path=path)
+    if "disk is full" in text:
+        return StoreError("no space left on device writing it", path=path)
+    if "malformed" in text:
+        return StoreError(f"the SQLite store is corrupt ({text})", path=path)
+    return StoreError(f"SQLite error: {text}", path=path)
+
+
+def _rollback(conn: sqlite3.Connection) -> None:
+    """Roll back what can be; a connection to a broken file may not even do that."""
+    with suppress(sqlite3.Error):
+        conn.rollback()
 
 
 def _run(row: sqlite3.Row) -> RunRecord:

@@ -10,7 +10,9 @@ Two ways through a file:
   each chunk is read once, CRC-checked and walked record by record.
 - linear scan: record after record from the start, for files without a usable summary (unfinished,
   truncated or written without one). Every complete message is kept; the reason is reported in
-  `McapFile.notes` for the caller to warn about.
+  `McapFile.notes` for the caller to warn about. Valid files laid out otherwise (unchunked, as the
+  Foxglove SDK writes with `use_chunks=False`, or with no statistics record) are scanned too;
+  `McapFile.layout` says what they are, with no fault in `notes`.
 """
 
 from __future__ import annotations
@@ -289,6 +291,8 @@ class McapFile:
         self.metadata: list[tuple[str, dict[str, str]]] = []
         self.statistics: Statistics | None = None
         self.notes: list[str] = []
+        # What a valid file that is read by scanning is (unchunked, no statistics), not a fault.
+        self.layout = ""
         self.compressions: set[str] = set()
         self.counts: dict[int, int] = {}
         self.start_ns: int | None = None
@@ -392,8 +396,12 @@ class McapFile:
         except Corrupt as exc:
             return None, f"the summary section is unreadable ({exc})"
         stats = summary.statistics
-        if stats is None:
-            return None, "the summary has no statistics record"
+        if stats is None:  # optional in the spec: without counts the index cannot be checked
+            self.layout = "has no statistics record"
+            return None, ""
+        if stats.chunk_count == 0 and not summary.chunks and stats.message_count:
+            self.layout = "is unchunked"  # messages at the top level
+            return None, ""
         if stats.chunk_count != len(summary.chunks):
             return None, (
                 f"the summary indexes {len(summary.chunks)} of {stats.chunk_count} chunks"

@@ -64,7 +64,9 @@ class FileSummary:
     compression: tuple[str, ...]  # chunk compressions seen ("none", "lz4", "zstd")
     start_ns: int | None
     end_ns: int | None
-    notes: tuple[str, ...]  # why the file was scanned or only partly read
+    notes: tuple[str, ...]  # why the file was scanned or only partly read (faults)
+    # What a valid file read by scanning is ("is unchunked ..."); "" for an indexed file.
+    layout: str = ""
 
     @property
     def camera_topics(self) -> tuple[str, ...]:
@@ -90,6 +92,7 @@ class RecordingInfo:
     indexed: bool
     compression: tuple[str, ...]
     metadata: dict[str, str] = field(default_factory=dict)
+    layout: str = ""  # what a valid file read by scanning is (FileSummary.layout)
 
     @property
     def duration_s(self) -> float:
@@ -105,8 +108,7 @@ class RecordingInfo:
             f"{self.start_ns} .. {self.end_ns} ns)",
             f"frames      {self.n_frames} images, {self.n_rows} index rows, "
             f"peer visible in {self.visible_share:.1%}",
-            f"file        {'indexed' if self.indexed else 'scanned (no usable index)'}, "
-            f"chunks: {', '.join(self.compression) or 'none'}",
+            f"file        {self._how_read()}, chunks: {', '.join(self.compression) or 'none'}",
         ]
         lines += [f"meta        {k} = {v}" for k, v in sorted(self.metadata.items())]
         lines.append("topics")
@@ -115,6 +117,15 @@ class RecordingInfo:
 
     def __str__(self) -> str:
         return self.format()
+
+    def _how_read(self) -> str:
+        if self.indexed:
+            return "indexed"
+        return (
+            f"scanned (a valid MCAP file that {self.layout})"
+            if self.layout
+            else ("scanned (no usable index)")
+        )
 
 
 def _utc(t_ns: int) -> str:
@@ -193,7 +204,7 @@ class Recording:
     def _build(cls, path: Path, mcap: McapFile, write_cache: bool) -> Recording:
         collector = _read(mcap, _Collector(mcap, decode=True))
         summary = collector.file_summary()
-        _warn_notes(path, summary.notes)
+        _warn_notes(path, summary.notes, summary.layout)
         robots, cameras, metadata = collector.validate()
         frames = collector.frame_tables()
         frame_times = np.concatenate([f.t_ns for f in frames.values()] + [np.zeros(0, np.int64)])
@@ -223,7 +234,7 @@ class Recording:
         robots = {rid: RobotDescription.from_json(j) for rid, j in info["robots"].items()}
         cameras = {rid: intrinsics_from_dict(c) for rid, c in info["cameras"].items()}
         summary = _summary_from_dict(path, info["summary"])
-        _warn_notes(path, summary.notes)
+        _warn_notes(path, summary.notes, summary.layout)
         return cls(path, mcap, index, robots, cameras, summary, dict(info["metadata"]), None)
 
     # --- the index ---
@@ -325,6 +336,7 @@ class Recording:
             indexed=summary.indexed,
             compression=summary.compression,
             metadata=dict(self.metadata),
+            layout=summary.layout,
         )
 
     # --- life cycle ---
@@ -463,6 +475,7 @@ class _Collector:
             start_ns=self.mcap.start_ns,
             end_ns=self.mcap.end_ns,
             notes=tuple(self.mcap.notes),
+            layout=self.mcap.layout,
         )
 
     def validate(
@@ -810,9 +823,15 @@ def _shared_led_names(path: Path, robots: dict[str, RobotDescription]) -> tuple[
     return next(iter(distinct)) if distinct else ()
 
 
-def _warn_notes(path: Path, notes: tuple[str, ...]) -> None:
+def _warn_notes(path: Path, notes: tuple[str, ...], layout: str = "") -> None:
+    """Faults as "read by scanning: ..."; a valid file's layout as what it is, not a fault."""
     if notes:
         warnings.warn(f"{path}: read by scanning: {'; '.join(notes)}", stacklevel=4)
+    elif layout:
+        warnings.warn(
+            f"{path}: a valid MCAP file that {layout}: read record by record, without an index",
+            stacklevel=4,
+        )
 
 
 def _summary_to_dict(summary: FileSummary) -> dict[str, Any]:
@@ -824,6 +843,7 @@ def _summary_to_dict(summary: FileSummary) -> dict[str, Any]:
         "start_ns": summary.start_ns,
         "end_ns": summary.end_ns,
         "notes": list(summary.notes),
+        "layout": summary.layout,
     }
 
 
@@ -837,4 +857,5 @@ def _summary_from_dict(path: Path, data: dict[str, Any]) -> FileSummary:
         start_ns=data["start_ns"],
         end_ns=data["end_ns"],
         notes=tuple(data["notes"]),
+        layout=str(data["layout"]),  # a KeyError: a cache from before layouts, rebuilt
     )

@@ -60,12 +60,14 @@ class SynthConfig:
 
     def __post_init__(self) -> None:
         checks: list[tuple[str, bool, str]] = [
-            ("minutes", self.minutes > 0, "must be > 0"),
-            ("width", self.width >= 16, "must be >= 16"),
-            ("height", self.height >= 16, "must be >= 16"),
-            ("fps", self.fps > 0, "must be > 0"),
-            ("mocap_hz", self.mocap_hz >= self.fps, "must be >= fps"),
-            ("led_period_s", self.led_period_s > 0, "must be > 0"),
+            # Upper bounds keep a typo from filling the disk or memory: a day of frames, 4K.
+            ("minutes", 0 < self.minutes <= 24 * 60, "must be in (0, 1440]"),
+            ("seed", 0 <= self.seed < 2**32, "must be in [0, 2**32)"),
+            ("width", 16 <= self.width <= 4096, "must be in [16, 4096]"),
+            ("height", 16 <= self.height <= 4096, "must be in [16, 4096]"),
+            ("fps", 0 < self.fps <= 240, "must be in (0, 240]"),
+            ("mocap_hz", self.fps <= self.mocap_hz <= 1000, "must be in [fps, 1000]"),
+            ("led_period_s", 0 < self.led_period_s <= 3600, "must be in (0, 3600]"),
             (
                 "led_jitter_s",
                 0 <= self.led_jitter_s < self.led_period_s / 2,
@@ -82,10 +84,10 @@ class SynthConfig:
                 self.floor in ("random", *FLOOR_STYLES),
                 f"must be one of random, {', '.join(FLOOR_STYLES)}",
             ),
-            ("mocap_noise_m", self.mocap_noise_m >= 0, "must be >= 0"),
-            ("mocap_noise_deg", self.mocap_noise_deg >= 0, "must be >= 0"),
-            ("noise_std", self.noise_std >= 0, "must be >= 0"),
-            ("exposure_s", self.exposure_s >= 0, "must be >= 0"),
+            ("mocap_noise_m", 0 <= self.mocap_noise_m <= 1, "must be in [0, 1]"),
+            ("mocap_noise_deg", 0 <= self.mocap_noise_deg <= 180, "must be in [0, 180]"),
+            ("noise_std", 0 <= self.noise_std <= 255, "must be in [0, 255]"),
+            ("exposure_s", 0 <= self.exposure_s <= 1, "must be in [0, 1]"),
             ("jpeg_quality", 1 <= self.jpeg_quality <= 100, "must be in [1, 100]"),
             (
                 "led_rgb",
