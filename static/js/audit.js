@@ -3,6 +3,7 @@
 // selection (stored in the server's SQLite store), and the exclusion list export.
 
 import { getJSON, query, sendJSON } from "./api.js";
+import { appendHTML, html, setHTML, sitePath } from "./html.js";
 import { emit, fmt, on, setStatus, state } from "./state.js";
 
 const $ = (id) => document.getElementById(id);
@@ -27,14 +28,13 @@ window.__dash.audit = view; // the browser tests read it
 let seq = 0;
 
 const active = () => panel.classList.contains("active");
-const escape = (text) => String(text ?? "").replace(/[&<>"]/g, (c) => ({ "&": "&amp;", "<": "&lt;", ">": "&gt;", '"': "&quot;" })[c]);
 
 async function loadKinds() {
   if (view.kinds) return;
   view.kinds = await getJSON("audit/kinds");
-  const options = view.kinds.map((k) => `<option value="${k.name}" title="${escape(k.title)}">${k.name}</option>`).join("");
-  kindSelect.insertAdjacentHTML("beforeend", options);
-  exportKind.insertAdjacentHTML("beforeend", options);
+  const options = html`${view.kinds.map((k) => html`<option value="${k.name}" title="${k.title}">${k.name}</option>`)}`;
+  appendHTML(kindSelect, options);
+  appendHTML(exportKind, options);
 }
 
 export async function refresh({ keep = false } = {}) {
@@ -78,48 +78,50 @@ function renderRun(page) {
   const info = $("audit-run");
   if (!run) {
     info.textContent = `no audit of ${page.recording} yet: run  ledpretext audit <recording> --checkpoint <ckpt>  (findings go to the runs folder's ledpretext.sqlite)`;
-    $("audit-kinds").innerHTML = "";
+    $("audit-kinds").replaceChildren();
     return;
   }
   const offsets = run.clock_offsets
     .map((o) => `${o.camera}→${o.peer} ${o.offset_ms >= 0 ? "+" : ""}${o.offset_ms.toFixed(0)} ms${o.significant ? "" : " (n.s.)"}`)
     .join(", ");
-  info.innerHTML =
-    `audit #${run.id} of <b>${escape(run.recording)}</b> · ${escape(run.finished_at)} · ` +
-    `${run.checkpoints.length ? `model ${escape(run.checkpoints.join(", "))}` : "no model audits"}` +
-    (offsets ? ` · LED clock offsets: ${escape(offsets)}` : "") +
-    (run.notes.length ? ` · <span title="${escape(run.notes.join("\n"))}">${run.notes.length} note${run.notes.length > 1 ? "s" : ""}</span>` : "");
-  $("audit-kinds").innerHTML = Object.entries(page.counts)
+  const models = run.checkpoints.length ? `model ${run.checkpoints.join(", ")}` : "no model audits";
+  const clocks = offsets ? ` · LED clock offsets: ${offsets}` : "";
+  const notes = run.notes.length
+    ? html` · <span title="${run.notes.join("\n")}">${run.notes.length} note${run.notes.length > 1 ? "s" : ""}</span>`
+    : "";
+  setHTML(info, html`audit #${run.id} of <b>${run.recording}</b> · ${run.finished_at} · ${models}${clocks}${notes}`);
+  const chips = Object.entries(page.counts)
     .sort((a, b) => b[1].total - a[1].total)
     .map(([kind, c]) => {
       const title = view.kinds.find((k) => k.name === kind)?.title || kind;
       const on = kindSelect.value === kind ? " on" : "";
-      return `<button class="chip${on}" data-kind="${kind}" title="${escape(title)}">${kind} <b>${c.total}</b>` +
-        `<span class="muted"> · ${c.unreviewed} open</span></button>`;
-    })
-    .join("");
+      return html`<button class="chip${on}" data-kind="${kind}" title="${title}">${kind} <b>${c.total}</b><span class="muted"> · ${c.unreviewed} open</span></button>`;
+    });
+  setHTML($("audit-kinds"), html`${chips}`);
 }
 
 function verdictBadge(verdict) {
-  return verdict ? `<span class="verdict v-${verdict}">${VERDICT_TEXT[verdict]}</span>` : `<span class="muted">—</span>`;
+  return verdict ? html`<span class="verdict v-${verdict}">${VERDICT_TEXT[verdict]}</span>` : html`<span class="muted">—</span>`;
 }
 
 function renderRows() {
-  body.innerHTML = view.findings
-    .map((f, i) => {
-      const checked = view.selected.has(f.id) ? " checked" : "";
-      return `<tr data-index="${i}" data-id="${f.id}" class="g-${f.group}">` +
-        `<td class="check"><input type="checkbox" data-id="${f.id}"${checked}></td>` +
-        `<td><span class="kind">${f.kind}</span></td>` +
-        `<td class="num">${f.row ?? "—"}</td>` +
-        `<td class="num">${fmt(f.t_s, 2)}</td>` +
-        `<td>${escape(f.camera || "—")}${f.peer ? ` → ${escape(f.peer)}` : ""}</td>` +
-        `<td>${escape(f.subject || "—")}</td>` +
-        `<td class="num"><span class="score" style="--s:${f.score}">${f.score.toFixed(2)}</span></td>` +
-        `<td class="review">${verdictBadge(f.verdict)}</td>` +
-        `<td class="why" title="${escape(f.explanation)}">${escape(f.explanation)}</td></tr>`;
-    })
-    .join("");
+  const rows = view.findings.map((f, i) => {
+    const checked = view.selected.has(f.id) ? " checked" : "";
+    const why = f.explanation ?? "";
+    const cells = [
+      html`<td class="check"><input type="checkbox" data-id="${f.id}"${checked}></td>`,
+      html`<td><span class="kind">${f.kind}</span></td>`,
+      html`<td class="num">${f.row ?? "—"}</td>`,
+      html`<td class="num">${fmt(f.t_s, 2)}</td>`,
+      html`<td>${f.camera || "—"}${f.peer ? ` → ${f.peer}` : ""}</td>`,
+      html`<td>${f.subject || "—"}</td>`,
+      html`<td class="num"><span class="score" style="--s:${f.score}">${f.score.toFixed(2)}</span></td>`,
+      html`<td class="review">${verdictBadge(f.verdict)}</td>`,
+      html`<td class="why" title="${why}">${why}</td>`,
+    ];
+    return html`<tr data-index="${i}" data-id="${f.id}" class="g-${f.group}">${cells}</tr>`;
+  });
+  setHTML(body, html`${rows}`);
   const pages = Math.max(1, Math.ceil(view.total / view.limit));
   $("audit-page").textContent = `page ${Math.floor(view.offset / view.limit) + 1}/${pages} · ${view.total.toLocaleString()} findings`;
   table.dataset.total = String(view.total);
@@ -155,8 +157,8 @@ function pick(index) {
   }
   body.querySelector(`tr[data-index="${index}"]`)?.scrollIntoView({ block: "nearest" });
   const kind = view.kinds.find((k) => k.name === f.kind);
-  detail.innerHTML = `<b>${f.kind}</b> · score ${f.score.toFixed(2)} (${escape(kind?.score || "")}) · ` +
-    `review: ${f.verdict ? `${VERDICT_TEXT[f.verdict]} at ${escape(f.reviewed_at)}` : "none"}<br>${escape(f.explanation)}`;
+  const review = f.verdict ? `${VERDICT_TEXT[f.verdict]} at ${f.reviewed_at ?? ""}` : "none";
+  setHTML(detail, html`<b>${f.kind}</b> · score ${f.score.toFixed(2)} (${kind?.score || ""}) · review: ${review}<br>${f.explanation ?? ""}`);
   if (f.open_row === null) {
     frame.hidden = true;
     frameNote.textContent = "this finding is about a whole stream: no frame to show";
@@ -217,9 +219,9 @@ async function exportList() {
       kinds: exportKind.value ? [exportKind.value] : [],
       include_unsure: $("audit-export-unsure").checked,
     });
-    out.innerHTML = `wrote <span class="mono">RUNS/${escape(result.id)}</span>: ${result.rows} rows: ${result.frames} whole frames, ${result.led_labels} LED labels (${escape(result.rule)}) · ` +
-      `<a id="audit-export-link" href="${result.download_url}" download>download</a><br>` +
-      `train with <span class="mono">ledpretext train --exclude RUNS/${escape(result.id)} …</span>`;
+    const counts = `${result.rows} rows: ${result.frames} whole frames, ${result.led_labels} LED labels (${result.rule ?? ""})`;
+    const link = html`<a id="audit-export-link" href="${sitePath(result.download_url)}" download>download</a>`;
+    setHTML(out, html`wrote <span class="mono">RUNS/${result.id}</span>: ${counts} · ${link}<br>train with <span class="mono">ledpretext train --exclude RUNS/${result.id} …</span>`);
     out.dataset.rows = String(result.rows);
     out.dataset.id = result.id;
     emit("exclusions"); // the Train form offers the new list

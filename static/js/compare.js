@@ -3,6 +3,7 @@
 // worse than A; a slider through a run's epoch checkpoints on one frame.
 
 import { ApiError, getJSON, query } from "./api.js";
+import { appendHTML, html, joinHtml, setHTML } from "./html.js";
 import { emit, fmt, on, state } from "./state.js";
 
 const evalList = document.getElementById("cmp-evals");
@@ -68,9 +69,9 @@ async function loadImage(img, path, params) {
 // --- Table I ---
 
 function fillEvals() {
-  evalList.innerHTML = "";
+  evalList.replaceChildren();
   if (!state.evals.length) {
-    evalList.innerHTML = `<span class="muted">no evaluations below the runs folder yet: evaluate a checkpoint first</span>`;
+    setHTML(evalList, html`<span class="muted">no evaluations below the runs folder yet: evaluate a checkpoint first</span>`);
   }
   if (!seeded && state.evals.length) {
     state.evals.slice(0, 8).forEach((e) => chosen.add(e.id));
@@ -106,7 +107,7 @@ async function refreshTable() {
   const ids = chosenIds();
   const seq = ++tableSeq;
   if (!ids.length) {
-    tableBody.innerHTML = "";
+    tableBody.replaceChildren();
     tableNote.textContent = "Choose evaluations above.";
     plot.hidden = true;
     document.getElementById("cmp-table").dataset.evals = "";
@@ -120,15 +121,15 @@ async function refreshTable() {
     return;
   }
   if (seq !== tableSeq) return;
-  tableBody.innerHTML = "";
+  tableBody.replaceChildren();
   table.rows.forEach((r, k) => {
     const tr = document.createElement("tr");
     tr.dataset.model = r.model;
-    tr.innerHTML = `<td class="num">${k + 1}</td><td>${r.model}</td><td class="num">${r.replicas}</td>
+    setHTML(tr, html`<td class="num">${k + 1}</td><td>${r.model}</td><td class="num">${r.replicas}</td>
       <td class="num" data-col="E_uv">${fmt(r.E_uv)}</td><td>[${fmt(r.E_uv_lo)}, ${fmt(r.E_uv_hi)}]</td>
       <td class="num" data-col="E_psi">${fmt(r.E_psi)}</td><td>[${fmt(r.E_psi_lo)}, ${fmt(r.E_psi_hi)}]</td>
       <td class="mono">${r.E_uv_replicas}; ${r.E_psi_replicas}</td><td class="num">${r.n_visible}</td>
-      <td class="mono small">${r.members.join("<br>")}</td>`;
+      <td class="mono small">${joinHtml(r.members, html`<br>`)}</td>`);
     tableBody.append(tr);
   });
   document.getElementById("cmp-table").dataset.evals = ids.join(",");
@@ -159,13 +160,13 @@ function defaultPair(fits) {
 function fillPair() {
   const before = { a: pick.a.value, b: pick.b.value };
   const keep = { recording: pick.recording.value, a: pick.a.value, b: pick.b.value };
-  pick.recording.innerHTML = "";
+  pick.recording.replaceChildren();
   for (const r of state.recordings) pick.recording.append(option(r.id, r.id));
   if (state.recordings.some((r) => r.id === keep.recording)) pick.recording.value = keep.recording;
   const fits = fitting(pick.recording.value);
   const [autoA, autoB] = defaultPair(fits);
   for (const [key, select, auto] of [["a", pick.a, autoA], ["b", pick.b, autoB]]) {
-    select.innerHTML = "";
+    select.replaceChildren();
     for (const c of fits) select.append(option(c.id, `${c.id} · epoch ${c.epoch}`));
     const mine = select.dataset.user && fits.some((c) => c.id === keep[key]);
     select.value = mine ? keep[key] : auto;
@@ -187,7 +188,7 @@ async function refreshRanking() {
   const body = document.querySelector("#cmp-ranking tbody");
   const missing = document.getElementById("cmp-ranking-missing");
   const note = document.getElementById("cmp-ranking-note");
-  body.innerHTML = "";
+  body.replaceChildren();
   const params = { recording: pick.recording.value, a: pick.a.value, b: pick.b.value, by: pick.by.value };
   if (!params.recording || !params.a || !params.b) return;
   let ranking;
@@ -195,7 +196,7 @@ async function refreshRanking() {
     ranking = await getJSON("compare/frames", params);
   } catch (err) {
     missing.hidden = false;
-    missing.innerHTML = "";
+    missing.replaceChildren();
     missing.append(err.message, " ");
     for (const [name, id] of [["A", params.a], ["B", params.b]]) {
       if (!err.message.includes(`(${id})`)) continue; // only the one without an evaluation
@@ -216,8 +217,8 @@ async function refreshRanking() {
     tr.dataset.row = String(r.row);
     const a = params.by === "E_uv" ? r.E_uv_a : r.E_psi_a;
     const b = params.by === "E_uv" ? r.E_uv_b : r.E_psi_b;
-    tr.innerHTML = `<td class="num">${r.row}</td><td class="num">${fmt(r.t_s, 1)}</td><td>${r.camera}</td>
-      <td class="num">${fmt(a)} ${unit}</td><td class="num">${fmt(b)} ${unit}</td><td class="num bad">+${fmt(r.delta)}</td>`;
+    setHTML(tr, html`<td class="num">${r.row}</td><td class="num">${fmt(r.t_s, 1)}</td><td>${r.camera}</td>
+      <td class="num">${fmt(a)} ${unit}</td><td class="num">${fmt(b)} ${unit}</td><td class="num bad">+${fmt(r.delta)}</td>`);
     tr.addEventListener("click", () => {
       pick.row.value = String(r.row);
       showPair();
@@ -235,11 +236,11 @@ async function refreshRanking() {
 function fillRuns() {
   const keep = evo.run.value;
   const runs = [...new Set(state.checkpoints.filter((c) => /^epoch_\d+\.safetensors$/.test(c.name)).map((c) => c.run))];
-  evo.run.innerHTML = "";
+  evo.run.replaceChildren();
   for (const run of runs) evo.run.append(option(run, run));
   if (runs.includes(keep)) evo.run.value = keep;
   const keepRec = evo.recording.value;
-  evo.recording.innerHTML = "";
+  evo.recording.replaceChildren();
   for (const r of state.recordings) evo.recording.append(option(r.id, r.id));
   if (state.recordings.some((r) => r.id === keepRec)) evo.recording.value = keepRec;
 }
@@ -261,10 +262,10 @@ function showEpoch() {
   if (!step) return;
   const m = step.metrics;
   evo.label.textContent = `epoch ${step.epoch} (${Number(evo.slider.value) + 1} of ${evo.steps.length})`;
-  evo.metrics.innerHTML = "";
+  evo.metrics.replaceChildren();
   for (const [k, label] of [["train_loss", "train loss"], ["val_loss", "val loss"], ["val_loss_calibrated", "val loss, calibrated"], ["val_E_uv_px640", "val E_uv [px]"], ["val_E_psi_deg", "val E_psi [deg]"]]) {
     if (!(k in m)) continue;
-    evo.metrics.insertAdjacentHTML("beforeend", `<dt>${label}</dt><dd>${fmt(m[k], k.endsWith("loss") ? 4 : 1)}</dd>`);
+    appendHTML(evo.metrics, html`<dt>${label}</dt><dd>${fmt(m[k], k.endsWith("loss") ? 4 : 1)}</dd>`);
   }
   loadImage(evo.img, "frame", {
     recording: evo.recording.value,

@@ -2,6 +2,7 @@
 // table; clicking a row opens that frame in the viewer.
 
 import { getJSON } from "./api.js";
+import { html, setHTML } from "./html.js";
 import { emit, fmt, setStatus, state } from "./state.js";
 
 const evalSelect = document.getElementById("eval");
@@ -34,9 +35,9 @@ function columns() {
 }
 
 export function setEvals(evals) {
-  evalSelect.innerHTML = evals.length
-    ? evals.map((e) => `<option value="${e.id}">${e.id} (${e.rows} rows)</option>`).join("")
-    : `<option value="">no evaluations under the runs folder</option>`;
+  setHTML(evalSelect, evals.length
+    ? html`${evals.map((e) => html`<option value="${e.id}">${e.id} (${e.rows} rows)</option>`)}`
+    : html`<option value="">no evaluations under the runs folder</option>`);
   // Keep the evaluation shown when the list is refreshed (a job added one).
   const keep = evals.find((e) => e.id === view.eval);
   if (evals.length) selectEval(keep ? keep.id : evals[0].id);
@@ -46,8 +47,8 @@ export function selectEval(id) {
   view.eval = id;
   evalSelect.value = id;
   const ev = state.evals.find((e) => e.id === id);
-  recordingFilter.innerHTML = `<option value="">all</option>` +
-    (ev?.recordings || []).map((r) => `<option value="${r}">${r}</option>`).join("");
+  const options = (ev?.recordings || []).map((r) => html`<option value="${r}">${r}</option>`);
+  setHTML(recordingFilter, html`<option value="">all</option>${options}`);
   view.offset = 0;
   refresh();
 }
@@ -86,29 +87,27 @@ export async function refresh() {
 }
 
 function cell(key, value) {
-  if (key === "visible") return `<td>${value ? "yes" : "no"}</td>`;
-  if (typeof value === "string") return `<td>${value}</td>`;
-  if (value === null || value === undefined) return `<td class="num na">—</td>`;
+  if (key === "visible") return html`<td>${value ? "yes" : "no"}</td>`;
+  if (typeof value === "string") return html`<td>${value}</td>`;
+  if (value === null || value === undefined) return html`<td class="num na">—</td>`;
   const digits = key === "row" ? 0 : key.startsWith("led_err") || key === "depth" ? 3 : key === "t_s" ? 2 : 1;
   const bad = (key === "E_uv" && value > 50) || (key === "E_psi" && value > 45) || (key.startsWith("led_err") && value > 0.5);
-  return `<td class="num${bad ? " bad" : ""}">${fmt(value, digits)}</td>`;
+  return html`<td class="num${bad ? " bad" : ""}">${fmt(value, digits)}</td>`;
 }
 
 function render(page) {
   const cols = columns();
-  head.innerHTML = `<tr>${cols
-    .map(([key, title, sortKey, numeric]) => {
-      const sorted = sortKey && sortKey === view.sort;
-      const cls = [numeric ? "num" : "", sorted ? "sorted" : "", sorted && view.desc ? "desc" : ""].join(" ");
-      return `<th class="${cls}" data-sort="${sortKey || ""}" title="${sortKey ? "sort" : ""}">${title}</th>`;
-    })
-    .join("")}</tr>`;
-  body.innerHTML = page.rows
-    .map((r, n) => {
-      const values = cols.map(([key]) => cell(key, key.startsWith("led_err_") ? r.led_errs[key.slice(8)] : r[key]));
-      return `<tr data-index="${n}" data-row="${r.row}" data-recording="${r.recording || ""}" data-camera="${r.camera}" data-peer="${r.peer}">${values.join("")}</tr>`;
-    })
-    .join("");
+  const titles = cols.map(([key, title, sortKey, numeric]) => {
+    const sorted = sortKey && sortKey === view.sort;
+    const cls = [numeric ? "num" : "", sorted ? "sorted" : "", sorted && view.desc ? "desc" : ""].join(" ");
+    return html`<th class="${cls}" data-sort="${sortKey || ""}" title="${sortKey ? "sort" : ""}">${title}</th>`;
+  });
+  setHTML(head, html`<tr>${titles}</tr>`);
+  const rows = page.rows.map((r, n) => {
+    const values = cols.map(([key]) => cell(key, key.startsWith("led_err_") ? r.led_errs[key.slice(8)] : r[key]));
+    return html`<tr data-index="${n}" data-row="${r.row}" data-recording="${r.recording || ""}" data-camera="${r.camera}" data-peer="${r.peer}">${values}</tr>`;
+  });
+  setHTML(body, html`${rows}`);
   const size = Number(sizeSelect.value);
   const pages = Math.max(1, Math.ceil(page.total / size));
   const current = Math.floor(view.offset / size) + 1;

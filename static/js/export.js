@@ -1,6 +1,7 @@
 // Video export of the current view (frame, overlays, markers) over a range of rows.
 
 import { getJSON, sendJSON } from "./api.js";
+import { html, setHTML, sitePath } from "./html.js";
 import { currentRow, on, state } from "./state.js";
 
 const start = document.getElementById("export-start");
@@ -46,7 +47,7 @@ async function poll(id) {
   for (;;) {
     const job = await getJSON(`videos/${id}`);
     if (job.status === "done") {
-      status.innerHTML = `${job.frames_total} frames: <a href="${job.mp4_url}" download>MP4</a> · <a href="${job.frames_url}" download>PNG frames (zip)</a>`;
+      setHTML(status, html`${job.frames_total} frames: <a href="${sitePath(job.mp4_url)}" download>MP4</a> · <a href="${sitePath(job.frames_url)}" download>PNG frames (zip)</a>`);
       return;
     }
     if (job.status === "failed") {

@@ -68,7 +68,7 @@ function inputFor(field, options, id) {
 
 // The exclusion lists the audit page exported (ids below the runs folder), keeping `chosen`.
 export function fillExclusions(select, lists, chosen = select.value) {
-  select.innerHTML = "";
+  select.replaceChildren();
   select.append(el("option", { value: "", text: lists.length ? "(none)" : "(none: export one on the Audit page)" }));
   for (const x of lists) {
     select.append(el("option", { value: x.id, text: `${x.id} · ${x.rows} rows · ${x.recordings.join(", ")}` }));
@@ -93,7 +93,7 @@ function fieldFor(field, options, prefix) {
 // Build the sections and fields of `schema` into `container`; returns a handle to read and mark
 // it. Fields marked advanced keep the recipe's values folded away, one fold per section.
 export function buildForm(container, schema, options = {}) {
-  container.innerHTML = "";
+  container.replaceChildren();
   const prefix = `${schema.kind}-f-`;
   for (const section of schema.sections) {
     const box = el("fieldset", { class: "form-section", dataset: { section: section.name } }, el("legend", { text: section.title }));

@@ -4,6 +4,7 @@
 
 import { ApiError, getJSON } from "./api.js";
 import { lineChart } from "./charts.js";
+import { html, setHTML } from "./html.js";
 import { emit, fmt, on, setStatus } from "./state.js";
 
 const tbody = document.querySelector("#jobs-table tbody");
@@ -60,16 +61,16 @@ async function refreshList() {
     throw err;
   }
   empty.hidden = jobs.length > 0;
-  tbody.innerHTML = "";
+  tbody.replaceChildren();
   for (const job of jobs) {
     const tr = document.createElement("tr");
     tr.dataset.job = job.id;
     tr.dataset.state = job.state;
     tr.classList.toggle("selected", job.id === live.id);
     const took = job.started_at ? (job.finished_at || Date.now() / 1000) - job.started_at : null;
-    tr.innerHTML = `<td class="mono">${job.id}</td><td>${job.kind}</td><td>${job.name}</td>
+    setHTML(tr, html`<td class="mono">${job.id}</td><td>${job.kind}</td><td>${job.name}</td>
       <td><span class="badge state-${job.state}">${job.state}</span></td><td class="num">${percent(job)}</td>
-      <td>${when(job.created_at)}</td><td class="num">${duration(took)}</td>`;
+      <td>${when(job.created_at)}</td><td class="num">${duration(took)}</td>`);
     tr.addEventListener("click", () => selectJob(job.id));
     tbody.append(tr);
   }
@@ -98,7 +99,7 @@ export function selectJob(id) {
   detail.dataset.job = id;
   tbody.querySelectorAll("tr").forEach((tr) => tr.classList.toggle("selected", tr.dataset.job === id));
   logEl.textContent = "";
-  const source = new EventSource(`/api/jobs/${id}/events`);
+  const source = new EventSource(`/api/jobs/${encodeURIComponent(id)}/events`);
   live.source = source;
   const mine = (fn) => (event) => {
     if (live.id === id) fn(JSON.parse(event.data));
@@ -157,7 +158,7 @@ function renderJob(job) {
   if (job.resumed_from) facts.push(["resumes", job.resumed_from]);
   if (job.note) facts.push(["note", job.note]);
   const dl = document.getElementById("job-facts");
-  dl.innerHTML = "";
+  dl.replaceChildren();
   for (const [k, v] of facts) {
     const dt = document.createElement("dt");
     dt.textContent = k;
@@ -187,11 +188,11 @@ function renderJob(job) {
 
 function renderOutputs(job) {
   const box = document.getElementById("job-outputs");
-  box.innerHTML = "";
+  box.replaceChildren();
   if (job.kind === "train") {
     const ids = [job.outputs.best, job.outputs.last, ...(job.outputs.checkpoints || [])].filter(Boolean);
     if (!ids.length) {
-      box.innerHTML = `<span class="muted">no checkpoint yet (one per epoch)</span>`;
+      setHTML(box, html`<span class="muted">no checkpoint yet (one per epoch)</span>`);
       return;
     }
     box.append(label("Checkpoints"));
@@ -199,7 +200,7 @@ function renderOutputs(job) {
       const chip = document.createElement("span");
       chip.className = "chip";
       chip.dataset.checkpoint = id;
-      chip.innerHTML = `<span class="mono">${id}</span> <button class="btn small" data-act="view">view</button> <button class="btn small" data-act="eval">evaluate</button>`;
+      setHTML(chip, html`<span class="mono">${id}</span> <button class="btn small" data-act="view">view</button> <button class="btn small" data-act="eval">evaluate</button>`);
       chip.querySelector('[data-act="view"]').addEventListener("click", () => emit("open-checkpoint", id));
       chip.querySelector('[data-act="eval"]').addEventListener("click", () => emit("evaluate", { checkpoint: id }));
       box.append(chip);

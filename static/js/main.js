@@ -49,7 +49,7 @@ function option(value, text, selected = false) {
 }
 
 function fillCheckpoints() {
-  checkpointSelect.innerHTML = "";
+  checkpointSelect.replaceChildren();
   checkpointSelect.append(option("", "(none: frames and ground truth only)"));
   const runs = new Map();
   for (const c of state.checkpoints) {
@@ -115,12 +115,12 @@ async function selectRecording(id, { camera = null, peer = null, row = null, che
   state.recording = id;
   state.recordingInfo = info;
   recordingSelect.value = id;
-  cameraSelect.innerHTML = "";
+  cameraSelect.replaceChildren();
   for (const cam of info.cameras) cameraSelect.append(option(cam.camera, `${cam.camera} (${cam.width}×${cam.height}, ${cam.fps.toFixed(1)} fps)`));
   state.camera = camera && info.cameras.some((c) => c.camera === camera) ? camera : info.cameras[0]?.camera ?? null;
   state.peer = peer;
   cameraSelect.value = state.camera ?? "";
-  ledSelect.innerHTML = "";
+  ledSelect.replaceChildren();
   for (const name of info.led_names) ledSelect.append(option(name, name));
   if (!info.led_names.includes(state.led)) state.led = info.led_names[0] ?? null;
   ledSelect.value = state.led ?? "";

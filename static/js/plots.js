@@ -1,6 +1,7 @@
 // The plots page: an evaluation's summary numbers and its error plots (PNG from the server).
 
 import { query } from "./api.js";
+import { html, setHTML } from "./html.js";
 import { fmt, state } from "./state.js";
 
 const select = document.getElementById("plot-eval");
@@ -15,14 +16,14 @@ const KINDS = [
 
 export function setPlotEvals(evals) {
   const keep = evals.find((e) => e.id === select.value);
-  select.innerHTML = evals.length
-    ? evals.map((e) => `<option value="${e.id}">${e.id}</option>`).join("")
-    : `<option value="">no evaluations under the runs folder</option>`;
+  setHTML(select, evals.length
+    ? html`${evals.map((e) => html`<option value="${e.id}">${e.id}</option>`)}`
+    : html`<option value="">no evaluations under the runs folder</option>`);
   if (evals.length) show(keep ? keep.id : evals[0].id);
 }
 
 function card(title, value, sub = "") {
-  return `<div class="card"><span>${title}</span><b>${value}</b><span>${sub}</span></div>`;
+  return html`<div class="card"><span>${title}</span><b>${value}</b><span>${sub}</span></div>`;
 }
 
 export function show(id) {
@@ -30,17 +31,18 @@ export function show(id) {
   const ev = state.evals.find((e) => e.id === id);
   if (!ev) return;
   const s = ev.summary;
-  summary.innerHTML = [
+  setHTML(summary, html`${[
     card("visible samples", fmt(s.n_visible, 0), `${ev.rows} rows, split ${ev.split}`),
     card("median E_uv", fmt(s.E_uv_median, 1, " px"), `95% CI ${fmt(s.E_uv_median_lo)}–${fmt(s.E_uv_median_hi)}`),
     card("median E_psi", fmt(s.E_psi_median, 1, "°"), `95% CI ${fmt(s.E_psi_median_lo)}–${fmt(s.E_psi_median_hi)}`),
     card("LED AUC", fmt(s.led_auc, 3), "facing, known LEDs"),
     card("checkpoint", ev.checkpoint || "—", `epoch ${fmt(s.epoch, 0)}`),
-  ].join("");
-  plots.innerHTML = KINDS.map(
+  ]}`);
+  const figures = KINDS.map(
     ([kind, caption]) =>
-      `<figure><img alt="${caption}" data-kind="${kind}" src="/api/plot${query({ eval: id, kind })}"><figcaption>${caption}</figcaption></figure>`,
-  ).join("");
+      html`<figure><img alt="${caption}" data-kind="${kind}" src="/api/plot${query({ eval: id, kind })}"><figcaption>${caption}</figcaption></figure>`,
+  );
+  setHTML(plots, html`${figures}`);
 }
 
 select.addEventListener("change", () => show(select.value));

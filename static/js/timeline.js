@@ -2,6 +2,7 @@
 // keyboard steps, and the strip plot of per-frame errors and LED states along time.
 
 import { currentRow, emit, setStatus, state, stats } from "./state.js";
+import { html, setHTML } from "./html.js";
 import { drawFrame, fetchFrame, showError, showRow } from "./viewer.js";
 
 const scrubber = document.getElementById("scrubber");
@@ -13,8 +14,8 @@ const sctx = strip.getContext("2d");
 const stripSource = document.getElementById("strip-source");
 
 const LABEL_W = 58;
-const ICON_PLAY = '<svg viewBox="0 0 16 16" width="14" height="14" aria-hidden="true"><path fill="currentColor" d="M5 3v10l8-5z"/></svg>';
-const ICON_PAUSE = '<svg viewBox="0 0 16 16" width="14" height="14" aria-hidden="true"><path fill="currentColor" d="M4 3h3v10H4zM9 3h3v10H9z"/></svg>';
+const ICON_PLAY = html`<svg viewBox="0 0 16 16" width="14" height="14" aria-hidden="true"><path fill="currentColor" d="M5 3v10l8-5z"/></svg>`;
+const ICON_PAUSE = html`<svg viewBox="0 0 16 16" width="14" height="14" aria-hidden="true"><path fill="currentColor" d="M4 3h3v10H4zM9 3h3v10H9z"/></svg>`;
 const COLOURS = { vis: "#223522", uv: "#4ea3f0", psi: "#f0954e", on: "#ff3b30", off: "#2a2f3a", grid: "#262b36" };
 
 export function seek(pos) {
@@ -55,7 +56,7 @@ function sleep(ms) {
 
 export function stop() {
   state.playing = false;
-  playButton.innerHTML = ICON_PLAY;
+  setHTML(playButton, ICON_PLAY);
   playButton.dataset.state = "paused";
   playButton.title = "play (Space)";
 }
@@ -65,7 +66,7 @@ export async function play() {
   if (!tl || state.playing) return;
   if (state.pos >= tl.rows.length - 1) state.pos = 0;
   state.playing = true;
-  playButton.innerHTML = ICON_PAUSE;
+  setHTML(playButton, ICON_PAUSE);
   playButton.dataset.state = "playing";
   playButton.title = "pause (Space)";
   stats.playStarted = 0;

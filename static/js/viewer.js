@@ -2,6 +2,7 @@
 // maps (P, P_n, Psi, LED values of the cell under the cursor) and the frame's facts.
 
 import { getBitmap, getJSON } from "./api.js";
+import { html, setHTML } from "./html.js";
 import { currentRow, emit, fmt, frameParams, on, setStatus, state, stats } from "./state.js";
 
 const canvas = document.getElementById("frame");
@@ -73,7 +74,7 @@ async function loadInfo(row) {
     if (currentRow() !== row) return;
     renderInfo(info);
   } catch (err) {
-    infoList.innerHTML = `<dt>error</dt><dd title="${err.message}">${err.message}</dd>`;
+    setHTML(infoList, html`<dt>error</dt><dd title="${err.message}">${err.message}</dd>`);
   }
 }
 
@@ -103,7 +104,7 @@ function renderInfo(info) {
       rows.push(["E_uv / E_psi", `${e.toFixed(1)} px / ${d.toFixed(1)}°`]);
     }
   }
-  infoList.innerHTML = rows.map(([k, v]) => `<dt>${k}</dt><dd title="${v}">${v}</dd>`).join("");
+  setHTML(infoList, html`${rows.map(([k, v]) => html`<dt>${k}</dt><dd title="${v}">${v}</dd>`)}`);
 }
 
 // Raw maps for hover, fetched shortly after the frame changes while paused.
@@ -124,7 +125,7 @@ function scheduleMaps(row) {
       if (lastHover) renderHover(lastHover);
       emit("maps", maps);
     } catch (err) {
-      hoverList.innerHTML = `<dt>maps</dt><dd title="${err.message}">${err.message}</dd>`;
+      setHTML(hoverList, html`<dt>maps</dt><dd title="${err.message}">${err.message}</dd>`);
     }
   }, 120);
 }
@@ -140,11 +141,11 @@ function renderHover(pos) {
   hctx.clearRect(0, 0, hoverCanvas.width, hoverCanvas.height);
   const m = state.maps;
   if (!pos) {
-    hoverList.innerHTML = `<dt>cell</dt><dd>${state.checkpoint ? "hover the frame" : "pick a checkpoint"}</dd>`;
+    setHTML(hoverList, html`<dt>cell</dt><dd>${state.checkpoint ? "hover the frame" : "pick a checkpoint"}</dd>`);
     return;
   }
   if (!m) {
-    hoverList.innerHTML = `<dt>cell</dt><dd>${state.playing ? "pause to inspect" : "loading maps…"}</dd>`;
+    setHTML(hoverList, html`<dt>cell</dt><dd>${state.playing ? "pause to inspect" : "loading maps…"}</dd>`);
     return;
   }
   const { width, height } = m.frame;
@@ -155,7 +156,7 @@ function renderHover(pos) {
   const j = Math.floor(x / cw);
   const [gh, gw] = m.grid;
   if (i < 0 || j < 0 || i >= gh || j >= gw) {
-    hoverList.innerHTML = `<dt>cell</dt><dd>outside the map</dd>`;
+    setHTML(hoverList, html`<dt>cell</dt><dd>outside the map</dd>`);
     return;
   }
   // Outline the cell on the hover canvas (canvas px = output px of the rendered frame).
@@ -164,16 +165,15 @@ function renderHover(pos) {
   hctx.strokeStyle = "rgba(255,255,255,0.9)";
   hctx.lineWidth = Math.max(1, sx);
   hctx.strokeRect(j * cw * sx, i * ch * sy, cw * sx, ch * sy);
-  const leds = Object.entries(m.led)
-    .map(([k, grid]) => `<dt>LED ${k}</dt><dd>${grid[i][j].toFixed(3)}</dd>`)
-    .join("");
-  hoverList.innerHTML =
-    `<dt>cell (i, j)</dt><dd>${i}, ${j}</dd>` +
-    `<dt>pixel</dt><dd>${x.toFixed(0)}, ${y.toFixed(0)}</dd>` +
-    `<dt>P</dt><dd>${m.p[i][j].toFixed(3)}</dd>` +
-    `<dt>P_n</dt><dd>${m.p_n[i][j].toExponential(2)}</dd>` +
-    `<dt>Psi</dt><dd>${m.psi_deg[i][j].toFixed(1)}°</dd>` +
-    leds;
+  const leds = Object.entries(m.led).map(([k, grid]) => html`<dt>LED ${k}</dt><dd>${grid[i][j].toFixed(3)}</dd>`);
+  setHTML(hoverList, html`${[
+    html`<dt>cell (i, j)</dt><dd>${i}, ${j}</dd>`,
+    html`<dt>pixel</dt><dd>${x.toFixed(0)}, ${y.toFixed(0)}</dd>`,
+    html`<dt>P</dt><dd>${m.p[i][j].toFixed(3)}</dd>`,
+    html`<dt>P_n</dt><dd>${m.p_n[i][j].toExponential(2)}</dd>`,
+    html`<dt>Psi</dt><dd>${m.psi_deg[i][j].toFixed(1)}°</dd>`,
+    leds,
+  ]}`);
 }
 
 hoverCanvas.addEventListener("mousemove", (event) => {
