@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from test_import_h5 import write_authors_h5
 
 from ledpretext.errors import LedpretextError
+from ledpretext.io import h5 as h5_module
 from ledpretext.io.h5 import H5ImportConfig, import_h5
 from ledpretext.io.ros2 import TopicMap, load_topic_map, parse_topic_map
 
@@ -102,6 +103,13 @@ def test_garbage_topic_map_files_give_a_map_or_a_source_error(tmp_path: Path, co
 
 
 # --- HDF5 ---
+
+
+@pytest.fixture(autouse=True)
+def no_metadata_child(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The metadata walk in a child process (0.4 s each; tested in test_hardening_import) is left
+    out here: hundreds of examples probe the import's own errors."""
+    monkeypatch.setattr(h5_module, "check_metadata_returns", lambda source, timeout_s=None: None)
 
 
 @pytest.fixture(scope="module")

@@ -374,3 +374,48 @@ def test_disk_full_during_the_rerun_export(tmp_path: Path, monkeypatch: pytest.M
     code = main(["export", "rerun", str(written.path), "-o", str(out), "--no-progress"])
     assert "rec.rrd: no space left on device writing it" in one_line_error(capsys, code)
     assert not out.exists() and not leftovers(tmp_path)
+
+
+# --- HDF5 metadata that libhdf5 never finishes reading ---
+
+
+def test_a_metadata_walk_that_does_not_return_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    source = tmp_path / "stuck.h5"
+    write_authors_h5(source, n=2)
+    monkeypatch.setattr(h5_module, "_METADATA_WALK", "import time; time.sleep(600)")
+    monkeypatch.setattr(h5_module, "METADATA_TIMEOUT_S", 1.0)
+    out = tmp_path / "out.mcap"
+    with pytest.raises(SourceError, match="damaged HDF5 metadata"):
+        import_h5(source, out, H5ImportConfig(progress=False))
+    assert not out.exists()
+
+
+# One byte of the small file below that makes libhdf5 loop forever reading the 'RIDs' attribute
+# (found by fuzzing); the offset holds for the file h5py writes today, pinned by its hash.
+STUCK_FILE_SHA256 = "79040cea5bb6bb6b"
+STUCK_OFFSET = 2121
+
+
+def test_a_file_whose_attributes_libhdf5_never_finishes_is_one_line(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import hashlib
+
+    from test_fuzz_import import write_mutated
+
+    data = write_authors_h5(tmp_path / "base.h5", n=6)
+    data["image"] = np.ascontiguousarray(data["image"][:, ::40, ::40])
+    source = tmp_path / "damaged.h5"
+    write_mutated(source, data, [])
+    content = bytearray(source.read_bytes())
+    if hashlib.sha256(content).hexdigest()[:16] != STUCK_FILE_SHA256:
+        pytest.skip("this h5py writes other bytes than the ones the damaged offset was found in")
+    content[STUCK_OFFSET] = 1
+    source.write_bytes(bytes(content))
+    monkeypatch.setattr(h5_module, "METADATA_TIMEOUT_S", 10.0)  # the sound walk takes < 1 s
+    out = tmp_path / "out.mcap"
+    with pytest.raises(SourceError, match="did not finish"):
+        import_h5(source, out, H5ImportConfig(progress=False))
+    assert not out.exists()

@@ -10,6 +10,8 @@ projections from the poses with our geometry and reports how far apart the two a
 from __future__ import annotations
 
 import math
+import subprocess
+import sys
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -184,6 +186,7 @@ def import_h5(source: Path, out: Path, config: H5ImportConfig | None = None) -> 
     inputs = [source, *([config.intrinsics] if config.intrinsics else [])]
     refuse_input_as_output(inputs, out, "out")
     check_output_folder(out, "out")
+    check_metadata_returns(source)
     try:
         file = h5py.File(source, "r")
     except (OSError, ValueError) as exc:
@@ -324,6 +327,40 @@ def _read_dataset(file: Any, source: Path, config: H5ImportConfig) -> _Dataset:
         pose_rel=pose_rel,
         image_shape=(int(image_shape[0]), int(image_shape[1])),
     )
+
+
+# Reads every attribute and dataset header, not the data: what libhdf5 can loop on forever when
+# the file's metadata is damaged (an attribute read never returns), so it runs in a child process.
+_METADATA_WALK = """
+import sys, h5py
+def walk(name, obj):
+    dict(obj.attrs)
+    getattr(obj, "shape", None)
+with h5py.File(sys.argv[1], "r") as f:
+    dict(f.attrs)
+    f.visititems(walk)
+"""
+METADATA_TIMEOUT_S = 60.0  # the walk takes well under a second on the authors' largest file
+
+
+def check_metadata_returns(source: Path, timeout_s: float | None = None) -> None:
+    """SourceError when libhdf5 does not finish reading `source`'s metadata within `timeout_s`.
+
+    Any other failure of the walk is left to the import itself, whose messages name the key.
+    """
+    timeout_s = METADATA_TIMEOUT_S if timeout_s is None else timeout_s
+    try:
+        subprocess.run(
+            [sys.executable, "-c", _METADATA_WALK, str(source)],
+            capture_output=True,
+            timeout=timeout_s,
+            check=False,
+        )
+    except subprocess.TimeoutExpired:
+        raise SourceError(
+            f"damaged HDF5 metadata: reading its attributes did not finish in {timeout_s:.0f} s",
+            source,
+        ) from None
 
 
 def _robot_ids(file: Any, source: Path) -> list[str]:
