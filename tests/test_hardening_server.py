@@ -414,7 +414,7 @@ def fill(folder: Path) -> None:
             f.flush()
 
 
-def test_jobs_on_a_full_disk_answer_507_and_leave_no_temporary_files(
+def test_jobs_on_a_full_disk_list_launch_507_and_leave_no_temporary_files(
     workspace: Workspace, tmp_path: Path
 ) -> None:
     with small_disk(tmp_path / "small") as disk:
@@ -424,9 +424,7 @@ def test_jobs_on_a_full_disk_answer_507_and_leave_no_temporary_files(
         with client_for(ws, cache_dir=disk / "cache") as client:
             assert client.get("/api/jobs").status_code == 200
             fill(disk)
-            listing = client.get("/api/jobs")
-            assert listing.status_code == 507, listing.text
-            assert "no space left on device" in listing.json()["detail"]
+            assert client.get("/api/jobs").status_code == 200  # reading needs no new file
             launched = client.post("/api/jobs/train", json={"config": train_config(ws)})
             assert launched.status_code == 507, launched.text
             assert not absolute_paths(launched.text)

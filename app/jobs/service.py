@@ -71,6 +71,7 @@ class Jobs:
 
     def close(self) -> None:
         self.runner.close()
+        self.store.close()
 
     def _busy(self, out_dir: str) -> bool:
         return bool(self.store.active_for(out_dir))

@@ -117,6 +117,15 @@ class JobStore:
         self.path = Path(path)
         with opened(self.path) as conn:
             migrate(conn, "job", MIGRATIONS)
+        # An idle connection for the store's lifetime: SQLite removes the WAL and shared-memory
+        # files when its last connection closes, and a reader that must create them again fails
+        # on a full disk; with this one open, listing jobs works whatever the disk holds.
+        self._keeper = sqlite3.connect(self.path, check_same_thread=False)
+        self._keeper.execute("SELECT count(*) FROM sqlite_master").fetchall()
+
+    def close(self) -> None:
+        """Close the idle connection (the store stays usable, a connection per call)."""
+        self._keeper.close()
 
     def create(
         self,
