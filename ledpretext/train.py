@@ -10,6 +10,7 @@ stage's best.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -69,7 +70,20 @@ def train(config: TrainConfig, *, stop_after: int | None = None) -> Path:
     device = resolve_device(config.device)
     # The recordings are opened and checked before the run folder is touched: a bad one leaves
     # no folder or progress file that looks like a run (frames are decoded later, "loading").
-    recordings = [Recording.open(p) for p in config.data.all_recordings()]
+    # All are closed when the run ends, however it ends.
+    with contextlib.ExitStack() as opened:
+        recordings = [opened.enter_context(Recording.open(p)) for p in config.data.all_recordings()]
+        return _run(config, plans, recordings, device, stop_after)
+
+
+def _run(
+    config: TrainConfig,
+    plans: Sequence[StagePlan],
+    recordings: Sequence[Recording],
+    device: torch.device,
+    stop_after: int | None,
+) -> Path:
+    """The stages of `train` on recordings already open."""
     robot = check_data(config, recordings)
     run_dir = Path(config.run_dir)
     if config.resume and (run_dir / "stages.json").exists():

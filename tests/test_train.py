@@ -674,3 +674,25 @@ def test_an_even_or_empty_p_blur_is_refused_before_any_frame_is_read(
     with pytest.raises(ConfigError, match="loss.p_blur"):
         train(tiny_config(tiny_recording, tmp_path / "run", p_blur=p_blur))
     assert not (tmp_path / "run" / "metrics.jsonl").exists()
+
+
+def test_train_closes_its_recordings_however_it_ends(
+    tiny_recording: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from ledpretext import train as train_module
+    from ledpretext.recording import Recording
+
+    closed: list[Path] = []
+    close = Recording.close
+    monkeypatch.setattr(Recording, "close", lambda rec: (closed.append(rec.path), close(rec)))
+    monkeypatch.setattr(train_module, "_run", lambda *args: tmp_path / "best.safetensors")
+    train_module.train(tiny_config(tiny_recording, tmp_path / "run"))
+    assert closed == [tiny_recording]
+    # The second recording does not open: the first is closed all the same.
+    damaged = tmp_path / "damaged.mcap"
+    damaged.write_bytes(b"\x89MCAP0\r\n")
+    config = tiny_config(tiny_recording, tmp_path / "run")
+    config.data.val_recordings = (damaged,)
+    with pytest.raises(RecordingError):
+        train_module.train(config)
+    assert closed == [tiny_recording, tiny_recording]
