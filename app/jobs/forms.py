@@ -285,18 +285,12 @@ class Launcher:
             )
         config.run_dir = self.output_dir(name, "name")
         config.progress = False
-        if config.data.exclude is not None:
-            check_text_file(config.data.exclude, "data.exclude")
         try:
-            robot = train_preflight(config)
+            robot = train_preflight(config)  # a binary exclusion list: ConfigError on its field
         except ConfigError:
             raise
         except LedpretextError as exc:
             raise ConfigError(exc.problem, field="data.recordings") from exc
-        except UnicodeError as exc:
-            # The library's readers should raise ConfigError themselves; until they all do, a
-            # file it cannot decode is still one line naming the field, never a 500.
-            raise ConfigError(f"a file is not text: {exc}", field="data.exclude") from exc
         n_leds = len(robot.leds)
         given_leds, value = lookup(given, "model.n_leds")
         if given_leds and value != n_leds:
@@ -422,23 +416,6 @@ def inside(root: Path, given: str | Path) -> Path | None:
         return None
     resolved = (root / path).resolve()  # root / an absolute path is that path
     return resolved if resolved.is_relative_to(root) else None
-
-
-def check_text_file(path: str | Path, field: str) -> None:
-    """ConfigError naming `field` when the file is not UTF-8 text (a picked binary file)."""
-    block = 1 << 20
-    try:
-        with open(path, "rb") as f:
-            head = f.read(block)
-        head.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        if len(head) < block or exc.start < block - 3:  # not a character cut by the block's end
-            raise ConfigError(
-                f"{Path(path).name} is not a text file (not UTF-8); pick an exclusion list",
-                field=field,
-            ) from None
-    except OSError as exc:
-        raise ConfigError(f"cannot read {Path(path).name}: {exc.strerror}", field=field) from None
 
 
 def _resolve(root: Path, file_id: str, suffix: str, kind: str, folder: str, field: str) -> Path:
