@@ -32,3 +32,8 @@ class ConfigError(LedpretextError):
 
 class SourceError(LedpretextError):
     """Data from another tool cannot be imported: a ROS bag, an HDF5 dataset or a topic map."""
+
+
+def one_line(exc: BaseException) -> str:
+    """An exception's message on one line: rosbags, YAML and HDF5 messages span several."""
+    return " ".join(str(exc).split()) or type(exc).__name__

@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from ledpretext import geometry
-from ledpretext.errors import SourceError
+from ledpretext.errors import SourceError, one_line
 from ledpretext.fsio import atomic_output, check_output_folder, refuse_input_as_output
 from ledpretext.robots import (
     PAPER_LEDS,
@@ -190,12 +190,12 @@ def import_h5(source: Path, out: Path, config: H5ImportConfig | None = None) -> 
     try:
         file = h5py.File(source, "r")
     except (OSError, ValueError) as exc:
-        raise SourceError(f"not a readable HDF5 file ({_one_line(exc)})", source) from None
+        raise SourceError(f"not a readable HDF5 file ({one_line(exc)})", source) from None
     with file:
         try:
             data = _read_dataset(file, source, config)
         except _H5_ERRORS as exc:
-            raise SourceError(f"damaged HDF5 content: {_one_line(exc)}", source) from None
+            raise SourceError(f"damaged HDF5 content: {one_line(exc)}", source) from None
         cam = _intrinsics(config, data.image_shape, source)
         convention, T_cam = _camera_world_poses(data, cam, config.camera_pose, source)
         mounts = {rid: _fit_mount(data, rid, T_cam[rid]) for rid in data.robots}
@@ -228,11 +228,6 @@ def import_h5(source: Path, out: Path, config: H5ImportConfig | None = None) -> 
 _H5_ERRORS = (OSError, RuntimeError, KeyError, ValueError, TypeError)
 
 
-def _one_line(exc: BaseException) -> str:
-    """An exception's message on one line: HDF5's span several (file, errno, buffer, offset)."""
-    return " ".join(str(exc).split()) or type(exc).__name__
-
-
 def _dataset(file: Any, key: str, source: Path) -> Any:
     """The dataset `key`, checked to be numeric with a sample axis (a group or a string array
     in its place is a malformed file, not a crash)."""
@@ -255,7 +250,7 @@ def _numbers(file: Any, key: str, source: Path) -> np.ndarray:
     try:
         return np.asarray(dataset[()])
     except _H5_ERRORS as exc:  # a damaged or unreadable block
-        raise SourceError(f"cannot read {key!r}: {_one_line(exc)}", source) from None
+        raise SourceError(f"cannot read {key!r}: {one_line(exc)}", source) from None
 
 
 def _read_dataset(file: Any, source: Path, config: H5ImportConfig) -> _Dataset:
@@ -373,7 +368,7 @@ def _robot_ids(file: Any, source: Path) -> list[str]:
         values = np.ravel(file.attrs["RIDs"])
         rids = [x.decode() if isinstance(x, bytes) else str(x) for x in values]
     except (OSError, TypeError, ValueError) as exc:  # an attribute type h5py cannot read
-        raise SourceError(f"cannot read the attribute 'RIDs': {_one_line(exc)}", source) from None
+        raise SourceError(f"cannot read the attribute 'RIDs': {one_line(exc)}", source) from None
     bad = [r for r in rids if not (r.startswith("RM") and r[2:].isascii() and r[2:].isdigit())]
     if bad or len(set(rids)) < 2:
         raise SourceError(f"attribute 'RIDs' must list two or more ids RM<k>, got {rids}", source)
@@ -693,7 +688,7 @@ def _read_images(file: Any, wanted: np.ndarray) -> list[np.ndarray]:
         block = dataset[sorted_idx.tolist()]
     except _H5_ERRORS as exc:
         # a damaged block of the source, not an output error of the recording being written
-        raise SourceError(f"cannot read 'image': {_one_line(exc)}", Path(file.filename)) from None
+        raise SourceError(f"cannot read 'image': {one_line(exc)}", Path(file.filename)) from None
     position = {int(j): k for k, j in enumerate(sorted_idx)}
     return [block[position[int(j)]] for j in wanted]
 

@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from ledpretext.data import jpeg_size
-from ledpretext.errors import SourceError
+from ledpretext.errors import SourceError, one_line
 from ledpretext.fsio import atomic_output, check_output_folder, refuse_input_as_output
 from ledpretext.robots import (
     CameraIntrinsics,
@@ -114,13 +114,8 @@ def load_topic_map(path: Path) -> TopicMap:
     except UnicodeDecodeError:
         raise SourceError("not a text file (a topic map is UTF-8 TOML)", path) from None
     except tomllib.TOMLDecodeError as exc:
-        raise SourceError(f"not valid TOML: {_one_line(exc)}", path) from None
+        raise SourceError(f"not valid TOML: {one_line(exc)}", path) from None
     return parse_topic_map(data, path)
-
-
-def _one_line(exc: BaseException) -> str:
-    """An exception's message on one line: rosbags, YAML and HDF5 messages span several."""
-    return " ".join(str(exc).split()) or type(exc).__name__
 
 
 def parse_topic_map(data: Mapping[str, Any], path: Path | None = None) -> TopicMap:
@@ -250,7 +245,7 @@ def _description(
             raise fail(f"{where} description {file}: not a text file (JSON expected)") from None
         except (DescriptionError, KeyError, TypeError, ValueError) as exc:
             # from_dict reads the JSON's fields as they come: a wrong type is a bad description
-            raise fail(f"{where} description {file}: {_one_line(exc)}") from None
+            raise fail(f"{where} description {file}: {one_line(exc)}") from None
         return replace(robot, robot_id=rid)
     model = entry.get("model", "robomaster_s1")
     if not isinstance(model, str) or model not in MODELS:
@@ -386,7 +381,7 @@ def import_ros2(bag: Path, topic_map: TopicMap | Path, out: Path) -> Ros2ImportR
         reader = AnyReader([bag], default_typestore=store)
         reader.open()
     except Exception as exc:  # rosbags and its YAML, MCAP and SQLite parsers raise their own
-        raise SourceError(f"not a readable rosbag2 bag: {_one_line(exc)}", bag) from None
+        raise SourceError(f"not a readable rosbag2 bag: {one_line(exc)}", bag) from None
     try:
         _check_topics(reader, tmap, bag)
         collected = _first_pass(reader, tmap, bag)
@@ -491,7 +486,7 @@ def _messages(reader: Any, connections: Sequence[Any], bag: Path) -> Iterator[tu
         except StopIteration:
             return
         except Exception as exc:  # struct, zstd, lz4, CDR or SQLite errors of a damaged bag
-            raise SourceError(f"the bag is damaged: {_one_line(exc)}", bag) from None
+            raise SourceError(f"the bag is damaged: {one_line(exc)}", bag) from None
         yield connection, log_ns, msg
 
 
@@ -606,7 +601,7 @@ def _camera_mount(
     try:
         T = static_chain(collected.static, r.base_frame, camera_frame)
     except ValueError as exc:  # scipy refuses a zero or non-finite quaternion
-        raise SourceError(f"a transform on {tmap.tf_static_topic}: {_one_line(exc)}", bag) from None
+        raise SourceError(f"a transform on {tmap.tf_static_topic}: {one_line(exc)}", bag) from None
     if T is None:
         frames = sorted(
             {f for tf in collected.static for f in (tf.header.frame_id, tf.child_frame_id)}
