@@ -28,11 +28,15 @@ def temp_path(path: Path) -> Path:
 
 
 @contextlib.contextmanager
-def atomic_output(path: str | Path, *, make_parents: bool = True) -> Iterator[Path]:
+def atomic_output(
+    path: str | Path, *, make_parents: bool = True, cache: bool = False
+) -> Iterator[Path]:
     """Yield a temporary path to write; on success it is fsynced and renamed to `path`.
 
     On any exception the temporary file is removed and `path` is left untouched; an OSError is
-    re-raised as `OutputError` naming `path` (ENOSPC as "no space left on device").
+    re-raised as `OutputError` naming `path` (ENOSPC as "no space left on device"). A `cache`
+    file (regenerable, written often) is renamed without the fsync and without the sweep of
+    killed writers' files, which its owner clears at start.
     """
     path = Path(path)
     if make_parents:
@@ -43,10 +47,12 @@ def atomic_output(path: str | Path, *, make_parents: bool = True) -> Iterator[Pa
     elif not path.parent.is_dir():
         raise OutputError(f"the folder {path.parent} does not exist", path)
     tmp = temp_path(path)
-    _remove_stale(path)
+    if not cache:
+        _remove_stale(path)
     try:
         yield tmp
-        _fsync(tmp)
+        if not cache:
+            _fsync(tmp)
         os.replace(tmp, path)
     except OSError as exc:
         _remove(tmp)

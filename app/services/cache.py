@@ -128,7 +128,7 @@ class MapCache:
         leaves no temporary file); OutputError when the disk is full or read-only."""
         data = maps.to_bytes()
         path = self.path(key)
-        with self._write_lock, atomic_output(path) as tmp:
+        with self._write_lock, atomic_output(path, cache=True) as tmp:
             tmp.write_bytes(data)
         with self._lock:
             old = self._files.pop(path, 0)
