@@ -260,6 +260,18 @@ def presence_auc_clear(table: pd.DataFrame) -> tuple[float, float]:
     return auc, float(barely.sum() / max(1, visible.sum()))
 
 
+def no_led_seen_share(table: pd.DataFrame) -> float:
+    """The share of in-view test frames in which the renderer saw none of the peer's LEDs
+    (occluded or facing away): no LED-read score can tell them from an empty frame."""
+    truths = [pd.read_parquet(truth_path(r)) for r in table["recording"].unique()]
+    truth = pd.concat(truths)
+    seen = [c for c in truth.columns if c.startswith("seen_")]
+    truth = truth.assign(any_seen=truth[seen].any(axis=1))[["t_ns", "camera", "any_seen"]]
+    merged = table.merge(truth, on=["t_ns", "camera"], how="left", validate="one_to_one")
+    visible = merged["visible"].to_numpy(bool)
+    return float((visible & ~merged["any_seen"].to_numpy(bool)).sum() / max(1, visible.sum()))
+
+
 def targets(table: pd.DataFrame, groups: dict[str, list[pd.DataFrame]]) -> list[str]:
     """The issue's checks, as lines: every Pretext run and their mean against the Dummy's, the
     Pretext against the Upperbound (same readout), presence AUC."""
@@ -293,6 +305,12 @@ def targets(table: pd.DataFrame, groups: dict[str, list[pd.DataFrame]]) -> list[
             f"{HIDDEN_SHARE:.0%} hidden or under {FEW_PIXELS} px ("
             f"{', '.join(f'{share:.0%}' for _, share in clear)} of the in-view frames): "
             f"{', '.join(f'{a:.3f}' for a, _ in clear)}"
+        )
+        unseen = no_led_seen_share(runs[0])
+        lines.append(
+            f"In-view frames that show none of the peer's LEDs: {unseen:.0%}; a presence score "
+            f"read from the LEDs ranks them like frames without the peer, so its AUC against "
+            f"motion capture's visibility is about {1 - unseen / 2:.3f} at most"
         )
         if f"Upperbound{suffix}" in rows.index:
             p, u = rows.loc[f"Pretext{suffix}"], rows.loc[f"Upperbound{suffix}"]
