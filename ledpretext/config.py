@@ -132,12 +132,6 @@ class TrainConfig:
         check_range("model.p_gain", m.p_gain, Range(0, 1000, low_open=True))
         if d.pair_window_s is not None:
             check_range("data.pair_window_s", d.pair_window_s, Range(0, 3600))
-        if d.presence_sampling_from is not None:
-            check_range(
-                "data.presence_sampling_from",
-                d.presence_sampling_from,
-                Range(0, 10_000, integer=True),
-            )
         if d.self_mask is not None:
             for value in d.self_mask:
                 check_range("data.self_mask", value, Range(0, 1))

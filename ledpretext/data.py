@@ -52,11 +52,6 @@ class DataConfig:
     # seconds whose LED labels differ most (`contrast_partners`); None = three LED periods as the
     # labels show them; 0 = frames drawn one by one.
     pair_window_s: float | None = None
-    # From this (0-based) epoch of a stage on, a Pretext run draws its training frames in
-    # proportion to the model's own presence score (readout.presence, no pose label): frames
-    # without the peer, where an LED label teaches nothing, stop taking half the steps; none =
-    # every frame alike. The Upperbound ignores it.
-    presence_sampling_from: int | None = 2
     # Black out the camera robot's own barrel, as the reference code does (rows 280-360, cols
     # 270-370 at 640x360), as fractions of the image (x0, y0, x1, y1); None keeps the image whole.
     self_mask: tuple[float, float, float, float] | None = (270 / 640, 280 / 360, 370 / 640, 1.0)
@@ -93,11 +88,6 @@ class DataConfig:
         if self.pair_window_s is not None and self.pair_window_s < 0:
             raise ConfigError(
                 f"must be >= 0 (or none), got {self.pair_window_s}", field="data.pair_window_s"
-            )
-        if self.presence_sampling_from is not None and self.presence_sampling_from < 0:
-            raise ConfigError(
-                f"must be >= 0 (or none), got {self.presence_sampling_from}",
-                field="data.presence_sampling_from",
             )
         for path in self.all_recordings():
             if not Path(path).is_file():

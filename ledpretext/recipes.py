@@ -67,7 +67,6 @@ CPU_BASE = Stage(
         "loss.p_blur": _c(3, "a peak pays its neighbourhood's loss, so P sits on the body, not on a lit LED"),
         "loss.shifted_from_epoch": _c(2, "after the start, (1 + cos) / 2 stops the pull of Psi onto the lit LED"),
         "data.pair_window_s": _c(None, "pairs within three LED periods show the same scene with other LED states"),
-        "data.presence_sampling_from": _c(2, "once the run has left chance, its own presence score spends the steps on frames that show the peer"),
         "optim.epochs": _c(12, "the budget that fits three replicas in two hours on two cores"),
         "optim.warmup_epochs": _c(0.25, "a long warm-up only delays leaving chance"),
         "optim.restart_steps": _c(1000, "a run judged at 500 steps was still leaving chance (0.99 of it, 0.88 at 1,000)"),
@@ -85,7 +84,6 @@ CPU_WIDE = Stage(
         "optim.warmup_epochs": _c(0.5, "a short warm-up for the new optimizer state"),
         "loss.clamp": _c("shifted", "the first stage ended with it"),
         "loss.shifted_from_epoch": _c(0, "already shifted"),
-        "data.presence_sampling_from": _c(0, "the first stage's model already tells frames with the peer"),
     },
 )  # fmt: skip
 

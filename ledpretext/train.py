@@ -50,7 +50,6 @@ from ledpretext.metrics import heading_error, position_error
 from ledpretext.model import LedFCN, ModelOutput, build_model
 from ledpretext.predictor import Predictor, resolve_device
 from ledpretext.progress import ProgressLog
-from ledpretext.readout import PRESENCE_THRESHOLD, led_probabilities, normalize_p, presence
 from ledpretext.recipes import StagePlan, stage_plans
 from ledpretext.recording import Recording
 from ledpretext.robots import RobotDescription
@@ -272,17 +271,11 @@ def train_epoch(
         disable=not ctx.config.progress,
         leave=False,
     )
-    if ctx.sampler.needs_scores(epoch):
-        score_presence(model, frames, ctx)
-        model.train()
-    for step, idx in enumerate(ctx.sampler.epoch(generator, epoch)):
+    for step, idx in enumerate(ctx.sampler.epoch(generator)):
         for group in optimizer.param_groups:
             group["lr"] = learning_rate(o, epoch * steps + step, steps)
         batch = augmented_batch(frames, idx, ctx, generator)
-        out = model(batch["image"])
-        loss, parts = compute_loss(ctx, out, batch, epoch)
-        if ctx.sampler.presence_from is not None:
-            ctx.sampler.record(idx, frame_presence(out))
+        loss, parts = compute_loss(ctx, model(batch["image"]), batch, epoch)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         if o.grad_clip > 0:
@@ -297,11 +290,9 @@ def train_epoch(
         if progress is not None:
             progress.step(ctx.first_epoch + epoch + 1, step + 1, steps, loss.item())
     bar.close()
-    stats = {f"train_{k}": v / steps for k, v in sums.items()}
-    if ctx.sampler.presence_from is not None:  # how many frames the model says show the peer
-        scores = ctx.sampler.scores
-        stats["train_shown_share"] = float((scores >= PRESENCE_THRESHOLD).float().mean())
-    return stats | {"lr": optimizer.param_groups[0]["lr"]}
+    return {f"train_{k}": v / steps for k, v in sums.items()} | {
+        "lr": optimizer.param_groups[0]["lr"]
+    }
 
 
 # LED-logit temperatures the calibrated validation loss tries (see `validate`).
@@ -393,20 +384,9 @@ class BatchSampler:
     few seconds earlier or later, other LED states), so `losses.contrastive_mil` can compare
     them; other stages, or frames without partners, draw frames one by one. An epoch has
     `n_frames // batch_size` steps either way (the last partial batch is dropped: BatchNorm likes
-    full ones).
+    full ones)."""
 
-    From `presence_from` on, frames are drawn with replacement in proportion to the model's
-    presence score (`record` keeps the latest score of each frame; a pair weighs the mean of its
-    two frames), floored at `PRESENCE_FLOOR` so that a frame misjudged once is drawn, and scored,
-    again."""
-
-    def __init__(
-        self,
-        n_frames: int,
-        batch_size: int,
-        partners: np.ndarray | None,
-        presence_from: int | None = None,
-    ) -> None:
+    def __init__(self, n_frames: int, batch_size: int, partners: np.ndarray | None) -> None:
         self.n_frames = n_frames
         self.batch_size = batch_size
         self.steps = steps_per_epoch(n_frames, batch_size)
@@ -415,8 +395,6 @@ class BatchSampler:
             self.partners = torch.as_tensor(partners)
             self.anchors = torch.as_tensor(np.flatnonzero(partners >= 0))
         self.pairs = batch_size // 2 if self.partners is not None else 0
-        self.presence_from = presence_from
-        self.scores = torch.full((n_frames,), math.nan)  # latest presence score per frame
 
     @classmethod
     def for_frames(
@@ -430,64 +408,19 @@ class BatchSampler:
             period = led_period_s(frames.table, led_names)
             window = PAIR_WINDOW_PERIODS * period if period else 0.0
         partners = contrast_partners(frames.table, led_names, window) if window > 0 else None
-        return cls(len(frames), batch, partners, config.data.presence_sampling_from)
+        return cls(len(frames), batch, partners)
 
-    def weighted(self, epoch: int) -> bool:
-        """Whether (0-based) `epoch` draws by presence."""
-        return self.presence_from is not None and epoch >= self.presence_from
-
-    def needs_scores(self, epoch: int) -> bool:
-        """`epoch` draws by presence but most frames were never scored (a stage's start, a
-        resumed run): `score_presence` fills them first."""
-        return self.weighted(epoch) and bool(self.scores.isnan().float().mean() > 0.5)
-
-    def record(self, idx: torch.Tensor, scores: torch.Tensor) -> None:
-        self.scores[idx.cpu()] = scores.detach().float().cpu()
-
-    def epoch(self, generator: torch.Generator, epoch: int = 0) -> Iterator[torch.Tensor]:
-        weighted = self.weighted(epoch)
+    def epoch(self, generator: torch.Generator) -> Iterator[torch.Tensor]:
         if self.partners is None:
-            order = self._order(torch.arange(self.n_frames), weighted, generator)
+            order = torch.randperm(self.n_frames, generator=generator)
             for step in range(self.steps):
                 yield order[step * self.batch_size : (step + 1) * self.batch_size]
             return
-        order = self._order(self.anchors, weighted, generator)
+        order = torch.randperm(len(self.anchors), generator=generator)
         for step in range(self.steps):
             picks = order[(torch.arange(self.pairs) + step * self.pairs) % len(order)]
-            yield torch.cat([picks, self.partners[picks]])
-
-    def _order(
-        self, frames: torch.Tensor, weighted: bool, generator: torch.Generator
-    ) -> torch.Tensor:
-        """The epoch's frames (anchors of pairs): a permutation, or a weighted draw."""
-        if not weighted:
-            return frames[torch.randperm(len(frames), generator=generator)]
-        weight = self.scores[frames]
-        if self.partners is not None:
-            weight = 0.5 * (weight + self.scores[self.partners[frames]])
-        weight = weight.nan_to_num(1.0).clamp(min=PRESENCE_FLOOR)  # unscored: drawn, then scored
-        count = self.steps * (self.pairs or self.batch_size)
-        return frames[torch.multinomial(weight, count, replacement=True, generator=generator)]
-
-
-# The least weight of a frame in a presence-weighted draw (a score is in [0, 1]): frames without
-# the peer still take a few percent of the steps.
-PRESENCE_FLOOR = 0.05
-
-
-@torch.no_grad()
-def score_presence(model: LedFCN, frames: FrameSet, ctx: StageContext) -> None:
-    """Every training frame's presence score under the current model, into the sampler."""
-    model.eval()
-    for start in range(0, len(frames), 64):
-        idx = torch.arange(start, min(start + 64, len(frames)))
-        out = model(frames.network_images(idx, ctx.device))
-        ctx.sampler.record(idx, frame_presence(out))
-
-
-def frame_presence(out: ModelOutput) -> torch.Tensor:
-    """(B,) the readout's presence score of each frame of a batch."""
-    return presence(led_probabilities(normalize_p(out.p_logit), out.led))
+            anchors = self.anchors[picks]
+            yield torch.cat([anchors, self.partners[anchors]])
 
 
 def steps_per_epoch(n_frames: int, batch_size: int) -> int:

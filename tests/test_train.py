@@ -396,35 +396,6 @@ def test_pretext_batches_are_pairs_of_frames_with_other_led_states() -> None:
     assert lone.pairs == 0 and len(next(lone.epoch(torch.Generator())).unique()) == 4
 
 
-def test_presence_sampling_draws_frames_by_the_models_own_score() -> None:
-    partners = np.array([1, 0, 3, 2, 5, 4, 7, 6])  # four pairs
-    sampler = BatchSampler(800, 40, np.tile(partners, 100) + np.repeat(np.arange(100) * 8, 8), 2)
-    generator = torch.Generator().manual_seed(0)
-    assert not sampler.weighted(1) and sampler.weighted(2)
-    assert sampler.needs_scores(2)  # nothing scored yet: the stage scores every frame first
-    shows_peer = torch.arange(800) % 8 < 4  # the first two pairs of every eight frames
-    sampler.record(torch.arange(800), torch.where(shows_peer, 0.9, 0.0))
-    assert not sampler.needs_scores(2)
-    drawn = torch.cat(list(sampler.epoch(generator, 2)))
-    share = shows_peer[drawn].float().mean().item()
-    assert 0.9 < share < 0.99  # 0.9 against the floor's 0.05 per frame: 0.947 expected
-    assert torch.equal(
-        drawn.view(sampler.steps, 2, -1)[:, 1],
-        torch.as_tensor(np.tile(partners, 100) + np.repeat(np.arange(100) * 8, 8))[
-            drawn.view(sampler.steps, 2, -1)[:, 0]
-        ],
-    )
-    uniform = torch.cat(list(sampler.epoch(generator, 1)))  # before `presence_from`: alike
-    assert 0.4 < shows_peer[uniform].float().mean().item() < 0.6
-
-
-def test_unscored_frames_are_drawn_as_if_they_showed_the_peer() -> None:
-    sampler = BatchSampler(100, 10, None, 0)
-    sampler.record(torch.arange(50), torch.zeros(50))  # half scored at 0, half never
-    drawn = torch.cat(list(sampler.epoch(torch.Generator().manual_seed(0), 0)))
-    assert (drawn >= 50).float().mean().item() > 0.9
-
-
 # --- recipes: several stages in one run folder ---
 
 
