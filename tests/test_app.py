@@ -385,7 +385,12 @@ def test_video_export_writes_mp4_and_png_frames(client: TestClient, site: Site) 
     assert count == done["frames_total"]
     frames = zipfile.ZipFile(io.BytesIO(client.get(done["frames_url"]).content))
     names = frames.namelist()
-    assert len(names) == done["frames_total"] and names[0] == "frames/frame_000000.png"
+    assert len(names) == done["frames_total"]
+    # Named by recording, camera and row, so the unzipped folder says what each frame is.
+    prefix = f"frames/{Path(site.recording).stem}_RM1_row"
+    rows = [int(n.removeprefix(prefix).removesuffix(".png")) for n in names]
+    assert all(n.startswith(prefix) for n in names) and rows == sorted(set(rows))
+    assert rows[0] >= 0 and rows[-1] <= 30
     first = cv2.imdecode(np.frombuffer(frames.read(names[0]), np.uint8), cv2.IMREAD_COLOR)
     assert first.shape == (180, 320, 3)
 

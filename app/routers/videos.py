@@ -9,7 +9,14 @@ from app.errors import not_found
 from app.paths import redact_paths
 from app.routers import ServicesDep
 from app.schemas import VideoJob, VideoRequest
-from app.services.video import Job, VideoOutput, render_frames, select_rows, write_video
+from app.services.video import (
+    Job,
+    VideoOutput,
+    frame_names,
+    render_frames,
+    select_rows,
+    write_video,
+)
 from app.state import Services
 
 router = APIRouter(tags=["videos"])
@@ -39,8 +46,11 @@ def start_video(services: ServicesDep, request: VideoRequest) -> VideoJob:
         services.catalog.check_match(request.checkpoint, request.recording)
     layers = [x for x in request.overlays if request.checkpoint or x == "gt"]
     options = frames.options(request.recording, layers, request.opacity, request.led, request.width)
-    _, _, rows = select_rows(rec, request.camera, request.peer, request.start_row, request.end_row)
+    camera, _, rows = select_rows(
+        rec, request.camera, request.peer, request.start_row, request.end_row
+    )
     rows = rows[: request.max_frames]
+    names = frame_names(request.recording, camera, rows)
 
     def maps_for(chunk):
         return frames.maps_many(request.checkpoint, request.recording, chunk)  # type: ignore[arg-type]
@@ -50,7 +60,9 @@ def start_video(services: ServicesDep, request: VideoRequest) -> VideoJob:
             job.frames_done = count
 
         images = render_frames(rec, rows, options, maps_for if request.checkpoint else None)
-        return write_video(images, job.out_dir, request.fps, png=True, progress=progress)
+        return write_video(
+            images, job.out_dir, request.fps, png=True, progress=progress, names=names
+        )
 
     return _job(services, services.videos.submit(len(rows), work))
 

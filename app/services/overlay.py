@@ -1,8 +1,10 @@
 """Frame + overlays, drawn with OpenCV (pure: arrays in, a BGR image out).
 
 Layers, bottom to top: P as a heatmap; Psi as a hue wheel masked by P (legend in the corner); one
-LED map; the ground truth (marker at u, v, psi arrow) and the prediction (marker, arrow); a panel
-with the peer's true LED states (facing LEDs ringed) beside the predicted LED probabilities.
+LED map (P and LED colour bars side by side along the bottom); a panel with the peer's true LED
+states (facing LEDs ringed) beside the predicted LED probabilities, top left or, when a marker
+would fall under it, top right; the ground truth (marker at u, v, psi arrow) and the prediction
+(marker, arrow) above everything.
 
 Arrows show the robot's forward direction as the camera sees it in a bird's-eye sense: psi = 0
 (the camera sees the robot's front) points down, towards the viewer; psi = +90 deg (the camera
@@ -112,27 +114,37 @@ def draw_view(
         _blend_cells(img, region, _map_layers(maps, options))
         if "psi" in layers:
             _hue_legend(img, ui)
+        bars = []
+        if "p" in layers:
+            bars.append(("P", cv2.COLORMAP_INFERNO))
         if "led" in layers and 0 <= options.led < len(led_names):
-            _colour_bar(img, ui, f"LED {led_names[options.led]}", cv2.COLORMAP_VIRIDIS)
-        elif "p" in layers:
-            _colour_bar(img, ui, "P", cv2.COLORMAP_INFERNO)
+            bars.append((f"LED {led_names[options.led]}", cv2.COLORMAP_VIRIDIS))
+        for slot, (label, cmap) in enumerate(bars):
+            _colour_bar(img, ui, label, cmap, slot)
 
+    marks = []  # (x, y, psi, colour, cross) in output px
     if (
         truth is not None
         and "gt" in layers
         and truth.visible
         and np.isfinite([truth.u, truth.v]).all()
     ):
-        _marker(img, truth.u * scale, truth.v * scale, truth.psi, GT_BGR, ui, cross=True)
+        marks.append((truth.u * scale, truth.v * scale, truth.psi, GT_BGR, True))
     pred_uv = None
     if maps is not None and "pred" in layers and maps.in_view:  # no peer seen: no marker
         sx = width / maps.input_size[0]
         sy = height / maps.input_size[1]
         pred_uv = (maps.uv[0] * sx, maps.uv[1] * sy)
-        _marker(img, pred_uv[0] * scale, pred_uv[1] * scale, maps.psi, PRED_BGR, ui, cross=False)
+        marks.append((pred_uv[0] * scale, pred_uv[1] * scale, maps.psi, PRED_BGR, False))
     if layers & {"gt", "pred"}:
-        _panel(img, truth if "gt" in layers else None, maps if "pred" in layers else None,
-               pred_uv, led_names, ui)  # fmt: skip
+        shown_truth = truth if "gt" in layers else None
+        shown_maps = maps if "pred" in layers else None
+        size = panel_size(shown_truth, shown_maps, pred_uv, len(led_names), ui)
+        if size is not None:
+            origin = panel_origin(size, (out_w, out_h), [m[:3] for m in marks], ui)
+            _panel(img, origin, shown_truth, shown_maps, pred_uv, led_names, ui)
+    for x, y, psi, colour, cross in marks:  # above the panel: a marker is never hidden
+        _marker(img, x, y, psi, colour, ui, cross=cross)
     return img
 
 
@@ -279,10 +291,19 @@ def _hue_legend_patch(ui: float) -> tuple[np.ndarray, np.ndarray]:
     return patch, mask
 
 
-def _colour_bar(img: np.ndarray, ui: float, label: str, cmap: int) -> None:
-    """A 0..1 colour bar in the bottom-left corner."""
+def colour_bar_box(ui: float, slot: int, frame_height: int) -> tuple[int, int, int, int]:
+    """(x0, y0, x1, y1) of the ramp of colour bar number `slot`, left to right from the
+    bottom-left corner, so P and an LED map each get their own."""
     w, h = int(110 * ui), max(6, int(8 * ui))
-    x0, y0 = int(10 * ui), img.shape[0] - int(12 * ui) - h
+    x0 = int(10 * ui) + slot * (w + int(24 * ui))
+    y0 = frame_height - int(12 * ui) - h
+    return x0, y0, x0 + w, y0 + h
+
+
+def _colour_bar(img: np.ndarray, ui: float, label: str, cmap: int, slot: int = 0) -> None:
+    """A 0..1 colour bar along the bottom, the `slot`-th from the left corner."""
+    x0, y0, x1, y1 = colour_bar_box(ui, slot, img.shape[0])
+    w, h = x1 - x0, y1 - y0
     _translucent_box(img, x0 - 6, y0 - int(16 * ui), x0 + w + 6, y0 + h + int(14 * ui), 0.6)
     ramp = colour_table(cmap)[np.linspace(0, 255, w).astype(np.uint8)]
     bar = img[y0 : y0 + h, x0 : x0 + w]  # cut off by the border of a very narrow frame
@@ -318,27 +339,92 @@ def _marker(img, x: float, y: float, psi: float, colour, ui: float, cross: bool)
         cv2.arrowedLine(img, tail, tip, colour, t, cv2.LINE_AA, tipLength=0.3)
 
 
+def _panel_rows(
+    truth: TruthMarks | None, maps: FrameMaps | None, pred_uv: tuple[float, float] | None
+) -> list[str]:
+    """The panel's text lines under the LED rows, top to bottom."""
+    lines = []
+    if maps is not None and pred_uv is None:
+        lines.append(f"no peer seen (presence {maps.presence:.2f})")
+    elif truth is not None and maps is not None and pred_uv is not None:
+        if truth.visible and np.isfinite([truth.u, truth.v]).all():
+            e_uv = math.hypot(pred_uv[0] - truth.u, pred_uv[1] - truth.v)
+            d = (maps.psi - truth.psi + math.pi) % (2 * math.pi) - math.pi
+            lines.append(f"E_uv {e_uv:.1f} px   E_psi {abs(math.degrees(d)):.0f} deg")
+        else:
+            lines.append("no pose truth (peer not in view)")
+    if truth is not None and not truth.visible and not any("not in view" in t for t in lines):
+        lines.append("peer not in view")  # a line of its own, clear of the LED names
+    return lines
+
+
+def panel_size(
+    truth: TruthMarks | None,
+    maps: FrameMaps | None,
+    pred_uv: tuple[float, float] | None,
+    n_leds: int,
+    ui: float,
+) -> tuple[int, int] | None:
+    """(w, h) of the LED panel in output px; None when it has nothing to show."""
+    rows = (truth is not None) + (maps is not None) + len(_panel_rows(truth, maps, pred_uv))
+    if rows == 0:
+        return None
+    w = int(40 * ui) + n_leds * int(46 * ui) + int(6 * ui)
+    return w, int(20 * ui) * (rows + 1) + int(4 * ui)
+
+
+def panel_origin(
+    size: tuple[int, int],
+    frame: tuple[int, int],
+    marks: Sequence[tuple[float, float, float]],
+    ui: float,
+) -> tuple[int, int]:
+    """Top-left corner of the LED panel: top left, or top right when a marker (x, y, psi) and
+    its arrow would fall under the panel there and are clear of it on the right."""
+    margin = int(6 * ui)
+    left = (margin, margin)
+    right = (max(margin, frame[0] - size[0] - margin), margin)
+    for origin in (left, right):
+        if not any(_mark_hits(origin, size, mark, ui) for mark in marks):
+            return origin
+    return left
+
+
+def _mark_hits(
+    origin: tuple[int, int], size: tuple[int, int], mark: tuple[float, float, float], ui: float
+) -> bool:
+    """Whether a marker's circle or arrow tip falls inside the box at `origin` of `size`."""
+    x, y, psi = mark
+    pad = 12 * ui  # the marker's radius and outline
+    points = [(x, y)]
+    if math.isfinite(psi):
+        dx, dy = arrow_direction(psi)
+        points.append((x + dx * 34 * ui, y + dy * 34 * ui))
+    x0, y0 = origin
+    x1, y1 = x0 + size[0], y0 + size[1]
+    return any(x0 - pad <= px <= x1 + pad and y0 - pad <= py <= y1 + pad for px, py in points)
+
+
 def _panel(
     img: np.ndarray,
+    origin: tuple[int, int],
     truth: TruthMarks | None,
     maps: FrameMaps | None,
     pred_uv: tuple[float, float] | None,
     led_names: Sequence[str],
     ui: float,
 ) -> None:
-    """Top-left panel: true LED states (facing ringed) and predicted LED probabilities."""
+    """The panel at `origin`: true LED states (facing ringed), predicted LED probabilities and
+    a line or two of the frame's errors or why there are none."""
     n = len(led_names)
+    size = panel_size(truth, maps, pred_uv, n, ui)
+    if size is None:
+        return
     col = int(46 * ui)
     label_w = int(40 * ui)
     line = int(20 * ui)
-    rows = (truth is not None) + (maps is not None)
-    rows += maps is not None and (truth is not None or pred_uv is None)
-    if rows == 0:
-        return
-    x0, y0 = int(6 * ui), int(6 * ui)
-    w = label_w + n * col + int(6 * ui)
-    h = line * (rows + 1) + int(4 * ui)
-    _translucent_box(img, x0, y0, x0 + w, y0 + h, 0.62)
+    x0, y0 = origin
+    _translucent_box(img, x0, y0, x0 + size[0], y0 + size[1], 0.62)
     y = y0 + int(14 * ui)
     for k, name in enumerate(led_names):
         _text(img, name, x0 + label_w + k * col, y, 0.36 * ui, (190, 190, 190))
@@ -357,9 +443,6 @@ def _panel(
                 _text(img, "?", cx - r // 2, cy + r, 0.36 * ui, LED_OFF_BGR)
             if k < len(truth.facing) and truth.facing[k]:
                 cv2.circle(img, (cx, cy), r + max(2, int(3 * ui)), FACING_BGR, 1, cv2.LINE_AA)
-        if not truth.visible:
-            _text(img, "not in view", x0 + label_w + n * col - int(62 * ui), y0 + int(14 * ui),
-                  0.3 * ui, (150, 150, 150))  # fmt: skip
     if maps is not None:
         y += line
         _text(img, "Pred", x0 + int(4 * ui), y, 0.4 * ui, PRED_BGR)
@@ -373,18 +456,8 @@ def _panel(
                 cv2.rectangle(img, (bx, by), (bx + fill, by + bar_h), LED_ON_BGR, -1)
             _text(img, f"{prob:.2f}"[1:] if prob < 1 else "1.0", bx + bar_w + int(2 * ui), y,
                   0.3 * ui, TEXT_BGR)  # fmt: skip
-    if maps is not None and pred_uv is None:
+    for text in _panel_rows(truth, maps, pred_uv):
         y += line
-        _text(img, f"no peer seen (presence {maps.presence:.2f})", x0 + int(4 * ui), y,
-              0.36 * ui, TEXT_BGR)  # fmt: skip
-    elif truth is not None and maps is not None and pred_uv is not None:
-        y += line
-        if truth.visible and np.isfinite([truth.u, truth.v]).all():
-            e_uv = math.hypot(pred_uv[0] - truth.u, pred_uv[1] - truth.v)
-            d = (maps.psi - truth.psi + math.pi) % (2 * math.pi) - math.pi
-            text = f"E_uv {e_uv:.1f} px   E_psi {abs(math.degrees(d)):.0f} deg"
-        else:
-            text = "no pose truth (peer not in view)"
         _text(img, text, x0 + int(4 * ui), y, 0.36 * ui, TEXT_BGR)
 
 

@@ -82,14 +82,23 @@ def render_frames(
             yield render_view(rec.image(row), m, truth, options, names)
 
 
+def frame_names(recording: str | Path, camera: str, rows: Sequence[int]) -> list[str]:
+    """Exported frames' file names: recording, camera and row, so a folder of them says what
+    each is (`demo_RM1_row000040.png`)."""
+    stem = Path(recording).stem
+    return [f"{stem}_{camera}_row{int(r):06d}.png" for r in rows]
+
+
 def write_video(
     frames: Iterable[np.ndarray],
     out_dir: Path,
     fps: float,
     png: bool = True,
     progress: Callable[[int], None] | None = None,
+    names: Sequence[str] | None = None,
 ) -> VideoOutput:
-    """Write `out_dir/video.mp4` (and `out_dir/frames/frame_NNNNNN.png` when `png`)."""
+    """Write `out_dir/video.mp4` (and with `png` one PNG per frame in `out_dir/frames/`, named
+    by `names`, else `frame_NNNNNN.png`)."""
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     mp4 = out_dir / "video.mp4"
@@ -115,7 +124,8 @@ def write_video(
                 )  # fmt: skip
             writer.write(frame)
             if frames_dir is not None:
-                cv2.imwrite(str(frames_dir / f"frame_{count:06d}.png"), frame)
+                name = names[count] if names is not None else f"frame_{count:06d}.png"
+                cv2.imwrite(str(frames_dir / name), frame)
             count += 1
             if progress is not None:
                 progress(count)
@@ -251,9 +261,10 @@ def render_video_files(
         if led is not None and led not in names:
             raise ConfigError(f"unknown LED {led!r}; LEDs: {', '.join(names)}", field="led")
         options = ViewOptions(frozenset(layers), opacity, names.index(led) if led else 0, width)
-        _, _, rows = select_rows(rec, camera, peer, start_row, end_row)
+        camera, _, rows = select_rows(rec, camera, peer, start_row, end_row)
         bar = tqdm(total=len(rows), desc="render", unit="frame", disable=not progress)
         frames = render_frames(rec, rows, options, maps_for)
-        result = write_video(frames, out_dir, fps, png=png, progress=lambda _: bar.update())
+        result = write_video(frames, out_dir, fps, png=png, progress=lambda _: bar.update(),
+                             names=frame_names(recording, camera, rows))  # fmt: skip
         bar.close()
     return result

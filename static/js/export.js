@@ -1,14 +1,16 @@
-// Video export of the current view (frame, overlays, markers) over a range of rows.
+// Export of the current view (frame, overlays, markers): a video over a range of rows, or the
+// frame on show as a PNG named after its recording, camera and row.
 
-import { getJSON, sendJSON } from "./api.js";
+import { ApiError, getJSON, query, sendJSON } from "./api.js";
 import { html, setHTML, sitePath } from "./html.js";
-import { currentRow, on, state } from "./state.js";
+import { currentRow, frameParams, on, state } from "./state.js";
 
 const start = document.getElementById("export-start");
 const end = document.getElementById("export-end");
 const fps = document.getElementById("export-fps");
 const go = document.getElementById("export-go");
 const status = document.getElementById("export-status");
+const saveFrame = document.getElementById("export-frame");
 
 on("timeline", (tl) => {
   const row = currentRow() ?? 0;
@@ -58,3 +60,35 @@ async function poll(id) {
     await new Promise((r) => setTimeout(r, 400));
   }
 }
+
+// "runs/a/lab.mcap", camera "RM1", row 42 -> "runs_a_lab_RM1_row000042.png": names that sort by
+// row and say where a figure came from.
+export function frameFileName(recording, camera, row) {
+  const stem = String(recording).replace(/\.mcap$/, "").replace(/[^A-Za-z0-9._-]+/g, "_");
+  const cam = String(camera ?? "").replace(/[^A-Za-z0-9._-]+/g, "_");
+  return `${stem}${cam ? `_${cam}` : ""}_row${String(row).padStart(6, "0")}.png`;
+}
+
+saveFrame.addEventListener("click", async () => {
+  const row = currentRow();
+  if (row === null) return;
+  saveFrame.disabled = true;
+  try {
+    const response = await fetch(`/api/frame${query({ ...frameParams(row), format: "png" })}`, { credentials: "same-origin" });
+    if (!response.ok) {
+      const body = await response.json().catch(() => ({}));
+      throw new ApiError(response.status, typeof body.detail === "string" ? body.detail : `${response.status} ${response.statusText}`);
+    }
+    const url = URL.createObjectURL(await response.blob());
+    const link = document.createElement("a");
+    link.href = url;
+    link.download = frameFileName(state.recording, state.camera, row);
+    link.click();
+    setTimeout(() => URL.revokeObjectURL(url), 10_000); // the download has the bytes by then
+    status.textContent = `saved ${link.download}`;
+  } catch (err) {
+    status.textContent = err.message;
+  } finally {
+    saveFrame.disabled = false;
+  }
+});

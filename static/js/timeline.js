@@ -1,9 +1,11 @@
-// The timeline: scrubber, play/pause at real time (the recording's frame rate) and faster,
-// keyboard steps, and the strip plot of per-frame errors and LED states along time.
+// The timeline: scrubber, play/pause at real time (the recording's frame rate) and faster with a
+// bounded look-ahead, and the strip plot of per-frame errors and LED states
+// along time, with the recording's audit findings and a time axis. The keys are main.js's.
 
-import { currentRow, emit, setStatus, state, stats } from "./state.js";
+import { getJSON } from "./api.js";
+import { currentRow, emit, on, setStatus, state, stats } from "./state.js";
 import { html, setHTML } from "./html.js";
-import { drawFrame, fetchFrame, showError, showRow } from "./viewer.js";
+import { drawFrame, fetchFrame, isAbort, settleRow, showError, showRow } from "./viewer.js";
 
 const scrubber = document.getElementById("scrubber");
 const position = document.getElementById("position");
@@ -14,9 +16,16 @@ const sctx = strip.getContext("2d");
 const stripSource = document.getElementById("strip-source");
 
 const LABEL_W = 58;
+const AXIS_H = 16; // the time axis under the bands [CSS px]
+const PREFETCH = 8; // frames requested ahead during playback
+const FINDINGS_LIMIT = 500; // the audit API's largest page: the highest scores first
+const TICK_STEPS = [0.1, 0.2, 0.5, 1, 2, 5, 10, 15, 30, 60, 120, 300, 600, 900, 1800, 3600];
 const ICON_PLAY = html`<svg viewBox="0 0 16 16" width="14" height="14" aria-hidden="true"><path fill="currentColor" d="M5 3v10l8-5z"/></svg>`;
 const ICON_PAUSE = html`<svg viewBox="0 0 16 16" width="14" height="14" aria-hidden="true"><path fill="currentColor" d="M4 3h3v10H4zM9 3h3v10H9z"/></svg>`;
-const COLOURS = { vis: "#223522", uv: "#4ea3f0", psi: "#f0954e", on: "#ff3b30", off: "#2a2f3a", grid: "#262b36" };
+const COLOURS = {
+  vis: "#223522", uv: "#4ea3f0", psi: "#f0954e", on: "#ff3b30", off: "#2a2f3a", grid: "#262b36",
+  finding: "#ffb347", axis: "#3a4252",
+};
 
 export function seek(pos) {
   const n = state.timeline?.rows.length || 0;
@@ -54,11 +63,34 @@ function sleep(ms) {
   return new Promise((resolve) => setTimeout(resolve, ms));
 }
 
+let playRun = 0; // which play() loop is the live one
+let ahead = new Map(); // during playback: pos -> { request: Promise of a decoded frame, controller }
+
 export function stop() {
   state.playing = false;
+  dropAhead(ahead); // what the player fetched ahead is not needed any more
   setHTML(playButton, ICON_PLAY);
   playButton.dataset.state = "paused";
   playButton.title = "play (Space)";
+}
+
+// A request for the frame at position `pos`, abortable when playback stops first.
+function prefetch(tl, pos) {
+  const controller = new AbortController();
+  const request = fetchFrame(tl.rows[pos], controller.signal);
+  request.catch(() => {}); // awaited later, or aborted
+  stats.prefetched += 1;
+  return { request, controller };
+}
+
+// Drop what was fetched ahead: abort what is in flight, free what arrived.
+function dropAhead(pending) {
+  for (const { request, controller } of pending.values()) {
+    controller.abort();
+    request.then((f) => f.bitmap.close?.(), () => {});
+    stats.prefetchDropped += 1;
+  }
+  pending.clear();
 }
 
 export async function play() {
@@ -71,23 +103,22 @@ export async function play() {
   playButton.title = "pause (Space)";
   stats.playStarted = 0;
   stats.playFrames = 0;
-  const ahead = new Map(); // pos -> Promise of a decoded frame
-  const depth = 8;
+  stats.prefetchMax = 0;
+  const run = ++playRun;
+  ahead = new Map();
   let next = state.pos + 1;
   let due = performance.now();
-  while (state.playing && next < tl.rows.length && state.timeline === tl) {
-    for (let k = next; k < Math.min(tl.rows.length, next + depth); k++) {
-      if (!ahead.has(k)) {
-        const request = fetchFrame(tl.rows[k]);
-        request.catch(() => {});
-        ahead.set(k, request);
-      }
+  const live = () => state.playing && run === playRun && state.timeline === tl;
+  while (live() && next < tl.rows.length) {
+    for (let k = next; k < Math.min(tl.rows.length, next + PREFETCH); k++) {
+      if (!ahead.has(k)) ahead.set(k, prefetch(tl, k));
     }
+    stats.prefetchMax = Math.max(stats.prefetchMax, ahead.size);
     let frame;
     try {
-      frame = await ahead.get(next);
+      frame = await ahead.get(next).request;
     } catch (err) {
-      showError(err.message);
+      if (!isAbort(err)) showError(err.message);
       break;
     }
     ahead.delete(next);
@@ -99,7 +130,7 @@ export async function play() {
       const wait = due - performance.now();
       if (wait > 1) await sleep(wait);
     }
-    if (!state.playing || state.timeline !== tl) {
+    if (!live()) {
       frame.bitmap.close?.();
       break;
     }
@@ -111,11 +142,14 @@ export async function play() {
     emit("moved", currentRow());
     next += 1;
   }
-  for (const request of ahead.values()) request.then((f) => f.bitmap.close?.()).catch(() => {});
+  if (run !== playRun) return; // a newer play() owns the player now
   const seconds = (performance.now() - stats.playStarted) / 1000;
   if (stats.playFrames > 1) setStatus(`played ${stats.playFrames} frames at ${(stats.playFrames / seconds).toFixed(1)} fps`);
   stop();
-  showRow(currentRow());
+  // Paused on a drawn frame: only its facts and maps are missing. A seek that stopped playback
+  // has its own request under way.
+  if (stats.lastRow === currentRow()) settleRow(currentRow());
+  else if (stats.shownRequest === stats.requested) showRow(currentRow());
 }
 
 export function togglePlay() {
@@ -129,13 +163,20 @@ function xOf(i, n, width) {
   return LABEL_W + ((width - LABEL_W) * (i + 0.5)) / Math.max(1, n);
 }
 
-let stripCache = null; // { key, canvas }: the static part of the strip for one timeline and size
+let stripCache = null; // { timeline, findings, key, canvas }: the strip without its cursor
+let findings = { timeline: null, items: [], total: 0 }; // the latest audit's, on this timeline
+
+// The bands of the strip, top to bottom [CSS px]: the time axis and the audit row at the bottom.
+function bandsOf(height) {
+  const axis = height - AXIS_H;
+  return { vis: [2, 10], uv: [13, 40], psi: [43, 66], leds: [69, axis - 13], audit: [axis - 11, axis - 2], axis: [axis, height] };
+}
 
 export function drawStrip() {
   const tl = state.timeline;
   const dpr = window.devicePixelRatio || 1;
   const width = strip.clientWidth || 800;
-  const height = strip.clientHeight || 132;
+  const height = strip.clientHeight || 148;
   if (strip.width !== Math.round(width * dpr)) {
     strip.width = Math.round(width * dpr);
     strip.height = Math.round(height * dpr);
@@ -144,8 +185,8 @@ export function drawStrip() {
   sctx.clearRect(0, 0, strip.width, strip.height);
   if (!tl) return;
   const key = `${width}x${height}@${dpr}`;
-  if (!stripCache || stripCache.timeline !== tl || stripCache.key !== key) {
-    stripCache = { timeline: tl, key, canvas: renderStrip(tl, width, height, dpr) };
+  if (!stripCache || stripCache.timeline !== tl || stripCache.findings !== findings || stripCache.key !== key) {
+    stripCache = { timeline: tl, findings, key, canvas: renderStrip(tl, width, height, dpr) };
   }
   sctx.drawImage(stripCache.canvas, 0, 0);
   // cursor
@@ -155,11 +196,11 @@ export function drawStrip() {
   sctx.lineWidth = 1;
   sctx.beginPath();
   sctx.moveTo(cx + 0.5, 0);
-  sctx.lineTo(cx + 0.5, height);
+  sctx.lineTo(cx + 0.5, height - AXIS_H);
   sctx.stroke();
 }
 
-// The strip without the cursor: drawn once per timeline (and size), then reused every frame.
+// The strip without the cursor: drawn once per timeline, findings and size, then reused.
 function renderStrip(tl, width, height, dpr) {
   const canvas = document.createElement("canvas");
   canvas.width = Math.round(width * dpr);
@@ -169,15 +210,15 @@ function renderStrip(tl, width, height, dpr) {
   const n = tl.rows.length;
   const leds = Object.keys(tl.leds);
   const plotW = width - LABEL_W;
-  const bands = { vis: [2, 10], uv: [14, 46], psi: [50, 80], leds: [84, height - 2] };
+  const bands = bandsOf(height);
   sctx.font = "10px system-ui, sans-serif";
   sctx.fillStyle = "#8a93a3";
   sctx.textBaseline = "middle";
   sctx.fillText("in view", 4, 6);
   const finiteUv = tl.E_uv.filter((v) => v !== null).sort((a, b) => a - b);
   const uvTop = finiteUv.length ? Math.max(1, finiteUv[Math.floor(finiteUv.length * 0.98)] || 1) : 1;
-  sctx.fillText(finiteUv.length ? `E_uv ≤${uvTop.toFixed(0)}` : "E_uv", 4, 30);
-  sctx.fillText("E_psi ≤180", 4, 65);
+  sctx.fillText(finiteUv.length ? `E_uv ≤${uvTop.toFixed(0)}` : "E_uv", 4, (bands.uv[0] + bands.uv[1]) / 2);
+  sctx.fillText("E_psi ≤180", 4, (bands.psi[0] + bands.psi[1]) / 2);
   const ledH = (bands.leds[1] - bands.leds[0]) / Math.max(1, leds.length);
   leds.forEach((k, r) => sctx.fillText(`LED ${k}`, 4, bands.leds[0] + ledH * (r + 0.5)));
   const cw = plotW / Math.max(1, n);
@@ -221,24 +262,154 @@ function renderStrip(tl, width, height, dpr) {
       }
     }
   });
+  drawFindings(sctx, tl, width, bands.audit);
+  drawAxis(sctx, tl, width, bands.axis);
   return canvas;
+}
+
+// Audit findings as amber ticks, higher scores taller; click one to open its row.
+function drawFindings(sctx, tl, width, band) {
+  sctx.fillStyle = "#8a93a3";
+  const mid = (band[0] + band[1]) / 2;
+  sctx.fillText("audit", 4, mid);
+  const own = findings.timeline === tl ? findings.items : [];
+  if (!own.length) {
+    sctx.fillStyle = "#5b6373";
+    sctx.fillText(findings.timeline === tl && findings.total ? "no findings on this camera" : "no audit findings", LABEL_W + 4, mid);
+    return;
+  }
+  sctx.fillStyle = COLOURS.finding;
+  for (const f of own) {
+    const h = (band[1] - band[0]) * (0.4 + 0.6 * Math.min(1, Math.max(0, f.score)));
+    sctx.fillRect(Math.round(xOf(f.pos, tl.rows.length, width)) - 1, band[1] - h, 2, h);
+  }
+}
+
+// A tick every `step` seconds, `step` chosen so labels sit about 90 px apart.
+export function tickStep(span, plotW) {
+  const wanted = span / Math.max(1, plotW / 90);
+  return TICK_STEPS.find((s) => s >= wanted) ?? TICK_STEPS[TICK_STEPS.length - 1];
+}
+
+export function tickLabel(t, step, span) {
+  if (span >= 120) {
+    const m = Math.floor(t / 60);
+    const sec = t - 60 * m;
+    return `${m}:${sec.toFixed(step < 1 ? 1 : 0).padStart(step < 1 ? 4 : 2, "0")}`;
+  }
+  return `${t.toFixed(step < 1 ? 1 : 0)} s`;
+}
+
+// The fractional position at which the strip reaches time t (x is by position, not time).
+function positionOf(times, t) {
+  let lo = 0;
+  let hi = times.length - 1;
+  while (lo < hi) {
+    const mid = (lo + hi) >> 1;
+    if (times[mid] < t) lo = mid + 1;
+    else hi = mid;
+  }
+  if (lo === 0 || times[lo] === times[lo - 1]) return lo;
+  return lo - 1 + (t - times[lo - 1]) / (times[lo] - times[lo - 1]);
+}
+
+function drawAxis(sctx, tl, width, band) {
+  const times = tl.t_s;
+  const n = times.length;
+  if (!n) return;
+  const [t0, t1] = [times[0], times[n - 1]];
+  const span = t1 - t0;
+  const step = tickStep(span, width - LABEL_W);
+  sctx.strokeStyle = COLOURS.axis;
+  sctx.fillStyle = "#8a93a3";
+  sctx.lineWidth = 1;
+  sctx.textBaseline = "top";
+  sctx.beginPath();
+  sctx.moveTo(LABEL_W, band[0] + 0.5);
+  sctx.lineTo(width, band[0] + 0.5);
+  sctx.stroke();
+  sctx.fillText("time", 4, band[0] + 3);
+  const ticks = [];
+  for (let t = Math.ceil(t0 / step - 1e-9) * step; t <= t1 + 1e-9; t += step) {
+    const x = Math.round(xOf(positionOf(times, t), n, width)) + 0.5;
+    sctx.beginPath();
+    sctx.moveTo(x, band[0]);
+    sctx.lineTo(x, band[0] + 4);
+    sctx.stroke();
+    const label = tickLabel(t, step, span);
+    const w = sctx.measureText(label).width;
+    sctx.fillText(label, Math.min(width - w - 2, Math.max(LABEL_W, x - w / 2)), band[0] + 5);
+    ticks.push(Number(t.toFixed(3)));
+  }
+  strip.dataset.ticks = ticks.join(" "); // the tests read the axis from here
+  strip.dataset.tickStep = String(step);
+  sctx.textBaseline = "middle";
+}
+
+async function loadFindings(tl) {
+  const recording = tl.recording;
+  let page;
+  try {
+    page = await getJSON("audit/findings", { recording, limit: FINDINGS_LIMIT });
+  } catch (err) {
+    setStatus(`audit findings: ${err.message}`, true);
+    return;
+  }
+  if (state.timeline !== tl) return; // another recording or camera by now
+  const index = new Map(tl.rows.map((row, pos) => [row, pos]));
+  const items = [];
+  for (const f of page.findings) {
+    const pos = index.get(f.open_row);
+    if (pos !== undefined) items.push({ pos, row: f.open_row, id: f.id, kind: f.kind, score: f.score, explanation: f.explanation });
+  }
+  findings = { timeline: tl, items, total: page.total };
+  window.__dash.stripFindings = items; // the browser tests read them
+  drawStrip();
+}
+
+// The finding drawn nearest to x (within a few px) in the audit row, if any.
+function findingAt(x, y, rect) {
+  const tl = state.timeline;
+  const band = bandsOf(rect.height).audit;
+  if (!tl || findings.timeline !== tl || y < band[0] - 3 || y > band[1] + 3) return null;
+  let best = null;
+  for (const f of findings.items) {
+    const d = Math.abs(xOf(f.pos, tl.rows.length, rect.width) - x);
+    if (d <= 4 && (!best || d < best.d)) best = { d, f };
+  }
+  return best?.f ?? null;
 }
 
 function seekFromStrip(event) {
   const tl = state.timeline;
   if (!tl) return;
   const rect = strip.getBoundingClientRect();
-  const x = event.clientX - rect.left - LABEL_W;
-  const frac = x / (rect.width - LABEL_W);
+  const x = event.clientX - rect.left;
   stop();
-  seek(Math.floor(frac * tl.rows.length));
+  const hit = findingAt(x, event.clientY - rect.top, rect);
+  if (hit) {
+    strip.dataset.openedFinding = String(hit.id);
+    seek(hit.pos);
+    return;
+  }
+  seek(Math.floor(((x - LABEL_W) / (rect.width - LABEL_W)) * tl.rows.length));
+}
+
+function describeUnder(event) {
+  const rect = strip.getBoundingClientRect();
+  const hit = findingAt(event.clientX - rect.left, event.clientY - rect.top, rect);
+  strip.title = hit ? `${hit.kind} · score ${hit.score.toFixed(2)} · row ${hit.row}: ${hit.explanation}` : "click or drag to seek";
 }
 
 let dragging = false;
 strip.addEventListener("mousedown", (e) => { dragging = true; seekFromStrip(e); });
 window.addEventListener("mouseup", () => { dragging = false; });
-strip.addEventListener("mousemove", (e) => { if (dragging) seekFromStrip(e); });
+strip.addEventListener("mousemove", (e) => {
+  if (dragging) seekFromStrip(e);
+  else describeUnder(e);
+});
 window.addEventListener("resize", () => drawStrip());
+on("timeline", (tl) => loadFindings(tl));
 
 // --- controls ---
 
@@ -249,26 +420,3 @@ document.getElementById("first").addEventListener("click", () => { stop(); seek(
 document.getElementById("last").addEventListener("click", () => { stop(); seek(1e9); });
 document.getElementById("prev").addEventListener("click", () => { stop(); seek(state.pos - 1); });
 document.getElementById("next").addEventListener("click", () => { stop(); seek(state.pos + 1); });
-
-document.addEventListener("keydown", (event) => {
-  const tag = event.target.tagName;
-  if (["INPUT", "SELECT", "TEXTAREA"].includes(tag) && event.target.type !== "range") return;
-  if (!document.getElementById("tab-viewer").classList.contains("active")) return;
-  const step = event.shiftKey ? 10 : 1;
-  const actions = {
-    ArrowRight: () => seek(state.pos + step),
-    ArrowLeft: () => seek(state.pos - step),
-    PageDown: () => seek(state.pos + 100),
-    PageUp: () => seek(state.pos - 100),
-    Home: () => seek(0),
-    End: () => seek(1e9),
-  };
-  if (event.key === " ") {
-    event.preventDefault();
-    togglePlay();
-  } else if (actions[event.key]) {
-    event.preventDefault();
-    stop();
-    actions[event.key]();
-  }
-});
