@@ -20,6 +20,8 @@ export const state = {
   playing: false,
   speed: 1,
   maps: null, // raw maps of the shown row (for hover)
+  tab: "viewer",
+  filters: {}, // the error browser's filters, name -> text; kept in the URL hash as f.<name>
 };
 
 // Counters the browser tests and the benchmark read.
@@ -35,6 +37,36 @@ export function on(event, fn) {
 
 export function emit(event, payload) {
   for (const fn of listeners.get(event) || []) fn(payload);
+}
+
+// The error browser's filters in the URL hash. errors.js calls setFilters() when the user changes
+// one (main.js writes the hash), and applies state.filters on "filters" (a link or a hash change
+// set them; main.js emits it after the Errors tab's evaluations are listed).
+export function setFilters(filters) {
+  const kept = Object.entries(filters).filter(([, value]) => value !== "" && value !== null && value !== undefined);
+  state.filters = Object.fromEntries(kept.map(([name, value]) => [name, String(value)]));
+  emit("filters-changed", state.filters);
+}
+
+// A link asked for something that is not there: shown in the banner under the top bar, naming it.
+export function linkProblem(text) {
+  emit("link-problem", text);
+}
+
+const TEXT_INPUTS = new Set(["text", "number", "search", "email", "password", "url", "tel", "date", "time", "datetime-local", "month", "week"]);
+
+// Whether a key pressed in `target` belongs to it (text typed, a list chosen from): shortcuts then
+// stay away; on a checkbox, button or slider they do not.
+export function typingIn(target) {
+  if (!(target instanceof Element)) return false;
+  if (target.isContentEditable || target.tagName === "TEXTAREA" || target.tagName === "SELECT") return true;
+  return target.tagName === "INPUT" && TEXT_INPUTS.has(target.type);
+}
+
+// What the "?" panel lists: each module that handles keys describes them here.
+export const shortcutHelp = [];
+export function describeKeys(group, keys, what) {
+  shortcutHelp.push({ group, keys, what });
 }
 
 export function currentRow() {
