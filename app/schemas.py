@@ -154,6 +154,8 @@ class SampleRow(BaseModel):
     E_psi: float | None
     led_err: float | None = Field(description="largest |p - truth| over known LEDs")
     led_errs: dict[str, float | None]
+    tag: SampleTagValue | None = Field(default=None, description="the sample's tag, if any")
+    note: str = Field(default="", description="the sample's free-text note")
 
 
 class SamplePage(BaseModel):
@@ -166,6 +168,71 @@ class SamplePage(BaseModel):
     descending: bool
     rows: list[SampleRow]
     led_names: list[str]
+
+
+# --- per-sample tags (the error browser) and plot data (the Plots tab) ---
+
+SampleTagValue = Literal["good", "bad", "review"]
+TagFilter = Literal["any", "tagged", "untagged", "good", "bad", "review"]
+
+
+class SampleTagRequest(BaseModel):
+    recording: str = Field(description="recording id")
+    row: int = Field(ge=0, description="index row")
+    tag: SampleTagValue | None = Field(default=None, description="null clears the tag")
+    note: str = Field(default="", max_length=500, description="free text; empty clears it")
+
+
+class SampleTag(BaseModel):
+    recording: str = Field(description="recording id")
+    row: int
+    tag: SampleTagValue | None
+    note: str
+    updated_at: float = Field(description="Unix time of the last change")
+
+
+class TagExclusionRequest(BaseModel):
+    tags: list[SampleTagValue] = Field(
+        default=["bad"], min_length=1, description="tags to leave out"
+    )
+    recording: str | None = Field(default=None, description="only this recording id")
+
+
+class PlotSeries(BaseModel):
+    name: str
+    kind: Literal["bars", "scatter", "line"]
+    colour: str
+    x: list[float | None]
+    y: list[float | None]
+    dash: bool = False
+    pick: bool = Field(default=False, description="points open their frame on a click")
+    sample: list[int] | None = Field(default=None, description="per point, its index in samples")
+
+
+class PlotPanel(BaseModel):
+    title: str
+    x_label: str
+    y_label: str
+    y_range: list[float] | None = None
+    series: list[PlotSeries]
+
+
+class PlotSample(BaseModel):
+    recording: str | None = Field(description="recording id in the data folder, if found")
+    row: int
+    camera: str
+    peer: str
+    E_uv: float | None
+    E_psi: float | None
+
+
+class PlotData(BaseModel):
+    eval: str
+    kind: str
+    title: str
+    note: str = Field(description="what was left out of the scatter, if anything")
+    panels: list[PlotPanel]
+    samples: list[PlotSample] = Field(description="the frames behind the scatter points")
 
 
 class EvalSummary(BaseModel):
@@ -223,7 +290,7 @@ class ErrorResponse(BaseModel):
 
 # --- jobs ---
 
-JobKind = Literal["train", "eval"]
+JobKind = Literal["train", "eval", "audit"]
 JobState = Literal["queued", "running", "succeeded", "failed", "cancelled"]
 
 

@@ -277,9 +277,11 @@ def table_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
-def point_plot(table: pd.DataFrame, path: Path | BinaryIO) -> Path | BinaryIO:
+def point_plot(
+    table: pd.DataFrame, path: Path | BinaryIO, samples: str = "visible test samples"
+) -> Path | BinaryIO:
     """The paper's point plot: median errors with 95% CI bars, one row per model (PNG, to a file
-    or a binary stream)."""
+    or a binary stream); `samples` names what the medians are over, for the title."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -295,7 +297,7 @@ def point_plot(table: pd.DataFrame, path: Path | BinaryIO) -> Path | BinaryIO:
         ax.set_xlim(left=0)
         ax.grid(axis="x", alpha=0.3)
     axes[0].set_yticks(y, table["model"])
-    fig.suptitle("Median errors on visible test samples (95% CI)", fontsize=10)
+    fig.suptitle(f"Median errors on {samples} (95% CI)", fontsize=10)
     fig.tight_layout()
     try:
         if isinstance(path, Path):

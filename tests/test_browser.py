@@ -196,9 +196,9 @@ def test_psi_view_screenshot(page) -> None:
 
 def test_3d_scene_connects_and_follows_the_timeline(page, server) -> None:
     _, services = server
-    page.wait_for_function(
-        "Number(document.getElementById('scene-status').dataset.clients || 0) >= 1"
-    )
+    if page.get_attribute("#scene-toggle", "aria-expanded") != "true":
+        page.click("#scene-toggle")  # the pane is lazy: no scene until it is opened
+    page.wait_for_function("document.getElementById('scene-status').dataset.client > ''")
     assert services.scene.clients() >= 1
     current = row(page)
     deadline = time.time() + 10
@@ -235,11 +235,11 @@ def test_error_table_sorts_and_a_row_opens_its_frame(page) -> None:
     assert page.is_visible("#tab-viewer") and not page.is_visible("#tab-errors")
 
 
-def test_plots_page_shows_pictures(page) -> None:
+def test_plots_page_draws_its_charts(page) -> None:
     page.click(".tabs button[data-tab='plots']")
     page.wait_for_function(
-        "[...document.querySelectorAll('#plots img')].every(i => i.complete && i.naturalWidth > 0)"
-        " && document.querySelectorAll('#plots img').length === 4"
+        "[...document.querySelectorAll('#plots figure')]"
+        ".filter(f => f.dataset.state === 'ready' && f.querySelector('canvas')).length === 4"
     )
     assert "median E_uv" in page.inner_text("#summary")
     page.screenshot(path=str(ARTIFACTS / "dashboard-plots.png"), full_page=True)

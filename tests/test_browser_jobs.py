@@ -208,9 +208,7 @@ def test_evaluate_the_checkpoint_and_see_its_metrics_in_the_comparison_table(pag
     assert row.locator("td[data-col='E_uv']").inner_text() == f"{summary['E_uv_median']:.1f}"
     assert row.locator("td[data-col='E_psi']").inner_text() == f"{summary['E_psi_median']:.1f}"
     assert page.locator("#cmp-table tbody tr").count() == 2  # with the site's run beside it
-    page.wait_for_function(
-        "(i => !i.hidden && i.complete && i.naturalWidth > 0)(document.getElementById('cmp-plot'))"
-    )
+    page.wait_for_selector("#cmp-plot:not([hidden]) #cmp-plot-uv canvas")
     # Two checkpoints on one frame: both frames and the P difference load, and the ranking fills.
     for image in ("cmp-img-a", "cmp-img-b", "cmp-img-diff", "evo-img"):
         page.wait_for_function(

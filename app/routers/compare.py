@@ -135,8 +135,9 @@ def compare_plot(
     table, _ = _grouped(services, eval, bootstrap)
     # Rows by number and loss only: the table beside the plot says what tells them apart.
     names = [f"{k + 1}. {str(m).split(' (')[0]}" for k, m in enumerate(table["model"])]
+    splits = sorted({services.catalog.eval(e).split for e in eval})
     buf = io.BytesIO()
-    point_plot(table.assign(model=names), buf)
+    point_plot(table.assign(model=names), buf, f"visible samples of split {', '.join(splits)}")
     return Response(buf.getvalue(), media_type="image/png", headers={"Cache-Control": "no-cache"})
 
 

@@ -1,28 +1,54 @@
-"""The per-sample error browser: evaluations, their tables (server-side filter/sort/paging) and
-their error plots.
+"""The per-sample error browser: evaluations, their tables (server-side filter/sort/paging),
+per-sample tags and the exclusion lists made of them, and their error plots (as data for the
+page's charts, and as PNG pictures).
 """
 
 from __future__ import annotations
 
 import threading
 from collections import OrderedDict
+from pathlib import Path
 from typing import Annotated
 
 from fastapi import APIRouter, Query, Response
 
-from app.errors import bad_request
+from app.db import db_path
+from app.errors import bad_request, not_found
+from app.paths import within
 from app.routers import ServicesDep
-from app.schemas import EvalSummary, SamplePage, SampleRow
+from app.routers.audits import EXCLUSIONS, _exclusion_file
+from app.schemas import (
+    EvalSummary,
+    PlotData,
+    PlotSample,
+    SamplePage,
+    SampleRow,
+    SampleTag,
+    SampleTagRequest,
+    TagExclusionRequest,
+    TagFilter,
+)
+from app.schemas_audit import ExclusionFile
 from app.services.catalog import EvalRef, finite_or_none
-from app.services.plots import PLOTS, render_plot
+from app.services.plots import PLOTS, plot_data, render_plot
 from app.services.samples import FILTERABLE, SampleTable, parse_range
+from app.services.tags import Tag, TagStore
 from app.state import Services
+from ledpretext.audit import write_exclusion_list
 
 router = APIRouter(tags=["evaluations"])
 _tables: OrderedDict[tuple[str, str], SampleTable] = OrderedDict()
 _plots: OrderedDict[tuple[str, str, str, str], bytes] = OrderedDict()
 _lock = threading.Lock()
 MAX_RANGES = 16  # filters per request: more than the filterable columns is never needed
+_tag_stores: dict[Path, TagStore] = {}
+
+
+def tag_store(services: Services) -> TagStore:
+    """The runs folder's tag store (one object per file: it remembers that the table exists)."""
+    path = db_path(services.settings.runs_dir)
+    with _lock:
+        return _tag_stores.setdefault(path, TagStore(path))
 
 
 def sample_table(services: Services, ref: EvalRef) -> SampleTable:
@@ -85,6 +111,7 @@ def samples(
         list[str],
         Query(alias="range", description="COLUMN:MIN:MAX filters, e.g. E_uv:10: (repeatable)"),
     ] = [],  # noqa: B006 (FastAPI copies defaults per request)
+    tag: Annotated[TagFilter, Query(description="rows with this tag, any tag, or none")] = "any",
 ) -> SamplePage:
     """One page of an evaluation's per-sample table, filtered and sorted on the server."""
     ref = services.catalog.eval(eval)
@@ -110,8 +137,19 @@ def samples(
             if services.catalog.recording_id_for(n) == recording
         ]
         names = matches[0] if matches else str(wanted)
-    page = table.page(sort, desc, offset, limit, visible_only, names, ranges)
-    rows = [SampleRow(**table.record(i, services.catalog.recording_id_for)) for i in page.indices]
+    ids = services.catalog.recording_id_for
+    tags = tag_store(services).of(i for i in map(ids, set(table.recording.tolist())) if i)
+    keep = None
+    if tag != "any":
+        keep = table.tag_mask(table.row_keys(ids), tags, tag)
+    page = table.page(sort, desc, offset, limit, visible_only, names, ranges, keep)
+    rows = []
+    for i in page.indices:
+        record = table.record(i, ids)
+        found = tags.get((record["recording"], record["row"]))
+        if found is not None:
+            record |= {"tag": found.tag, "note": found.note}
+        rows.append(SampleRow(**record))
     return SamplePage(
         eval=ref.id,
         total=page.total,
@@ -147,3 +185,102 @@ def plot(
             while len(_plots) > 32:
                 _plots.popitem(last=False)
     return Response(data, media_type="image/png", headers={"Cache-Control": "private, max-age=60"})
+
+
+@router.get("/plot_data", response_model=PlotData)
+def plot_points(
+    services: ServicesDep,
+    eval: str = Query(description="evaluation id"),  # noqa: A002
+    kind: str = Query(description=f"one of {', '.join(PLOTS)}"),
+) -> PlotData:
+    """An error plot of an evaluation as data for an interactive chart: panels of series, and
+    the frames behind the scatter points (a click on one opens it)."""
+    if kind not in PLOTS:
+        raise bad_request(f"unknown plot {kind!r}; plots: {', '.join(PLOTS)}")
+    ref = services.catalog.eval(eval)
+    _, table = services.catalog.eval_table(ref)
+    table = table.reset_index(drop=True)
+    data = plot_data(kind, table)
+    samples = []
+    for position in data["positions"]:
+        r = table.iloc[position]
+        samples.append(
+            PlotSample(
+                recording=services.catalog.recording_id_for(str(r["recording"])),
+                row=int(r["row"]),
+                camera=str(r["camera"]),
+                peer=str(r["peer"]),
+                E_uv=finite_or_none(float(r["E_uv"])),
+                E_psi=finite_or_none(float(r["E_psi"])),
+            )
+        )
+    return PlotData(
+        eval=ref.id,
+        kind=kind,
+        title=f"{PLOTS[kind]}: visible samples of split {ref.split} ({ref.id})",
+        note=data["note"],
+        panels=data["panels"],
+        samples=samples,
+    )
+
+
+# --- tags ---
+
+
+def _tag_view(tag: Tag) -> SampleTag:
+    return SampleTag(
+        recording=tag.recording,
+        row=tag.row,
+        tag=tag.tag,  # type: ignore[arg-type]
+        note=tag.note,
+        updated_at=tag.updated_at,
+    )
+
+
+@router.put("/tags", response_model=SampleTag)
+def set_tag(services: ServicesDep, request: SampleTagRequest) -> SampleTag:
+    """Tag a sample (a recording's index row) good, bad or review, with a note; no tag and an
+    empty note remove it. Kept in the runs folder's SQLite store."""
+    rows = len(services.catalog.recording(request.recording).index)  # 404 for unknown ones
+    if request.row >= rows:
+        raise not_found(f"row {request.row} is out of range: {request.recording} has {rows} rows")
+    saved = tag_store(services).set(request.recording, request.row, request.tag, request.note)
+    if saved is None:
+        return SampleTag(recording=request.recording, row=request.row, tag=None, note="",
+                         updated_at=0.0)  # fmt: skip
+    return _tag_view(saved)
+
+
+@router.get("/tags", response_model=list[SampleTag])
+def list_tags(
+    services: ServicesDep,
+    recording: str = Query(description="recording id"),
+) -> list[SampleTag]:
+    """The tags of a recording's samples, by row."""
+    services.catalog.recording_path(recording)  # refuses hostile ids
+    found = tag_store(services).of([recording])
+    return [_tag_view(t) for _, t in sorted(found.items())]
+
+
+@router.post("/tags/exclusions", response_model=ExclusionFile)
+def export_tag_exclusions(services: ServicesDep, request: TagExclusionRequest) -> ExclusionFile:
+    """Write the samples carrying these tags as an exclusion list (whole frames) to
+    `<runs>/exclusions/`, where the Train form offers it for `data.exclude`."""
+    if request.recording is not None:
+        services.catalog.recording_path(request.recording)  # refuses hostile ids
+    tags = sorted(set(request.tags))
+    found = tag_store(services).with_tags(tags, request.recording)
+    scope = Path(request.recording).stem if request.recording else "all"
+    file_id = f"{EXCLUSIONS}/tags-{'-'.join(tags)}-{scope}.csv"
+    if within(services.settings.runs_dir, services.settings.runs_dir / file_id) is None:
+        raise bad_request(f"runs/{EXCLUSIONS} leads out of the runs folder (a symlink); refused")
+    write_exclusion_list(
+        services.settings.runs_dir / file_id,
+        [(Path(t.recording).name, t.row, "") for t in found],
+        [
+            f"samples tagged {' or '.join(tags)} in the error browser"
+            + (f" ({request.recording})" if request.recording else ""),
+            "use with: ledpretext train --data.exclude FILE",
+        ],
+    )
+    return _exclusion_file(services, file_id)

@@ -1,5 +1,6 @@
-"""Error plots of a per-sample table as PNG pictures (matplotlib, Agg): histograms, error vs
-heading, error vs distance, and the LED probabilities split by the true state.
+"""Error plots of a per-sample table: histograms, error vs heading, error vs distance, and the
+LED probabilities split by the true state; as data for the page's charts (`plot_data`) and as
+PNG pictures for export (matplotlib, Agg).
 """
 
 from __future__ import annotations
@@ -140,3 +141,133 @@ def _leds(vis: pd.DataFrame, _: pd.DataFrame):
     axes[0][0].set_ylabel("visible samples")
     axes[0][0].legend(fontsize=7)
     return fig
+
+
+# --- the same plots as data, for the page's interactive charts ---
+
+MAX_POINTS = 4000  # scatter points per plot: more adds nothing the eye can see, only bytes
+
+
+def plot_data(kind: str, table: pd.DataFrame, seed: int = 0) -> dict:
+    """Plot `kind` as panels of series (bars, scatter points, median and quartile lines) over the
+    visible rows; scatter points name their table position in `positions` so a click can open
+    the frame. JSON-ready: NaN becomes None."""
+    vis = table[table["visible"].astype(bool)] if len(table) else table
+    panels, positions, note = {
+        "histograms": _histogram_data,
+        "heading": _heading_data,
+        "distance": _distance_data,
+        "leds": _led_data,
+    }[kind](vis, seed)
+    return {"kind": kind, "panels": panels, "positions": positions, "note": note}
+
+
+def _clean(values: np.ndarray) -> list[float | None]:
+    return [round(float(v), 4) if np.isfinite(v) else None for v in values]
+
+
+def _histogram_data(vis: pd.DataFrame, _: int) -> tuple[list[dict], list[int], str]:
+    panels = []
+    for column, unit, colour in (("E_uv", "px", UV_COLOUR), ("E_psi", "deg", PSI_COLOUR)):
+        values = _finite(vis[column]) if column in vis else np.zeros(0)
+        top = (
+            (float(np.percentile(values, 99)) if column == "E_uv" else 180.0)
+            if len(values)
+            else 1.0
+        )
+        counts, edges = np.histogram(np.clip(values, 0, top), bins=40, range=(0, max(top, 1e-6)))
+        median = float(np.median(values)) if len(values) else float("nan")
+        panels.append({
+            "title": f"{column}, n = {len(values)}, median {median:.1f} {unit}",
+            "x_label": f"{column} [{unit}]",
+            "y_label": "visible samples",
+            "series": [{
+                "name": "samples", "kind": "bars", "colour": colour,
+                "x": _clean((edges[:-1] + edges[1:]) / 2), "y": _clean(counts.astype(float)),
+            }],
+        })  # fmt: skip
+    return panels, [], ""
+
+
+def _sampled(n: int, seed: int) -> np.ndarray:
+    """Positions 0..n-1, at most MAX_POINTS of them (a fixed random subset, in order)."""
+    if n <= MAX_POINTS:
+        return np.arange(n)
+    return np.sort(np.random.default_rng(seed).choice(n, MAX_POINTS, replace=False))
+
+
+def _binned_data(
+    vis: pd.DataFrame, x: np.ndarray, edges: np.ndarray, x_label: str, seed: int
+) -> tuple[list[dict], list[int], str]:
+    """E_uv and E_psi along `x`: a scatter of samples with the median and quartiles per bin."""
+    keep = _sampled(len(vis), seed)
+    positions = [int(p) for p in vis.index.to_numpy()[keep]]
+    panels = []
+    for column, unit, colour in (("E_uv", "px", UV_COLOUR), ("E_psi", "deg", PSI_COLOUR)):
+        y = vis[column].to_numpy(np.float64) if len(vis) else np.zeros(0)
+        centres, quartiles = [], []
+        for a, b in zip(edges[:-1], edges[1:], strict=True):
+            sel = (x >= a) & (x < b) & np.isfinite(y)
+            if sel.sum() >= 3:
+                centres.append((a + b) / 2)
+                quartiles.append(np.percentile(y[sel], [25, 50, 75]))
+        q = np.array(quartiles).reshape(-1, 3)
+        series = [{
+            "name": "sample", "kind": "scatter", "colour": colour, "pick": True,
+            "x": _clean(x[keep]), "y": _clean(y[keep]), "sample": list(range(len(keep))),
+        }]  # fmt: skip
+        for k, name in ((1, "median"), (0, "25%"), (2, "75%")):
+            series.append({
+                "name": name, "kind": "line", "colour": "#e8ecf2" if k == 1 else "#9aa3b2",
+                "dash": k != 1, "x": _clean(np.array(centres)), "y": _clean(q[:, k]),
+            })  # fmt: skip
+        finite = y[np.isfinite(y)]
+        top = float(np.percentile(finite, 99)) * 1.05 if column == "E_uv" and len(finite) else 180.0
+        panels.append({
+            "title": f"{column} [{unit}]", "x_label": x_label, "y_label": f"{column} [{unit}]",
+            "y_range": [0.0, max(top, 1e-6)], "series": series,
+        })  # fmt: skip
+    note = (
+        f"a random {len(keep)} of {len(vis)} visible samples shown" if len(keep) < len(vis) else ""
+    )
+    return panels, positions, note
+
+
+def _heading_data(vis: pd.DataFrame, seed: int) -> tuple[list[dict], list[int], str]:
+    psi = np.degrees(vis["psi_true"].to_numpy(np.float64)) if len(vis) else np.zeros(0)
+    label = "true heading psi [deg] (0 = camera sees the front)"
+    return _binned_data(vis, psi, np.linspace(-180, 180, 25), label, seed)
+
+
+def _distance_data(vis: pd.DataFrame, seed: int) -> tuple[list[dict], list[int], str]:
+    depth = vis["depth"].to_numpy(np.float64) if len(vis) else np.zeros(0)
+    finite = depth[np.isfinite(depth)]
+    top = float(np.percentile(finite, 99)) if len(finite) else 1.0
+    label = "distance to the peer (camera depth) [m]"
+    return _binned_data(vis, depth, np.linspace(0, max(top, 0.5), 16), label, seed)
+
+
+def _led_data(vis: pd.DataFrame, _: int) -> tuple[list[dict], list[int], str]:
+    names = [c[4:-5] for c in vis.columns if c.startswith("led_") and c.endswith("_prob")]
+    edges = np.linspace(0, 1, 21)
+    centres = _clean((edges[:-1] + edges[1:]) / 2)
+    panels = []
+    for name in names:
+        prob = vis[f"led_{name}_prob"].to_numpy(np.float64)
+        truth = vis[f"led_{name}_true"].to_numpy(np.float64)
+        scored = np.ones(len(vis), bool)
+        for flag in (f"led_{name}_known", f"facing_{name}"):
+            if flag in vis:
+                scored &= vis[flag].to_numpy(bool)
+        series = []
+        for state, colour, label in ((1, "#ff3b30", "true on"), (0, "#8a93a3", "true off")):
+            counts, _ = np.histogram(prob[scored & (truth == state)], bins=edges)
+            series.append({
+                "name": label, "kind": "bars", "colour": colour, "x": centres,
+                "y": _clean(counts.astype(float)),
+            })  # fmt: skip
+        panels.append({
+            "title": f"{name} (facing, n = {int(scored.sum())})", "x_label": "predicted p(on)",
+            "y_label": "visible samples", "series": series,
+        })  # fmt: skip
+    return panels, [], ""

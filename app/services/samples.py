@@ -100,8 +100,11 @@ class SampleTable:
         visible_only: bool = False,
         recording: str | None = None,
         ranges: Mapping[str, tuple[float | None, float | None]] | None = None,
+        keep: np.ndarray | None = None,
     ) -> Page:
-        mask = np.ones(len(self), bool)
+        """Rows that pass every filter (`keep`: a boolean mask of its own, e.g. by tag), sorted,
+        from `offset` on."""
+        mask = np.ones(len(self), bool) if keep is None else keep.copy()
         if visible_only:
             mask &= self.visible
         if recording is not None:
@@ -115,6 +118,25 @@ class SampleTable:
         order = self.order(sort, descending)
         kept = order[mask[order]]
         return Page(total=int(len(kept)), indices=kept[offset : offset + limit])
+
+    def row_keys(self, recording_id: Callable[[str], str | None]) -> list[tuple[str | None, int]]:
+        """(recording id, index row) of every table row: how tags name a sample."""
+        ids = {name: recording_id(name) for name in np.unique(self.recording)}
+        rows = self.columns["row"].astype(np.int64)
+        return [(ids[name], int(row)) for name, row in zip(self.recording, rows, strict=True)]
+
+    def tag_mask(
+        self, keys: list[tuple[str | None, int]], tags: Mapping, wanted: str
+    ) -> np.ndarray:
+        """Rows whose tag matches `wanted`: "tagged", "untagged" or a tag's name ("any": all)."""
+        if wanted == "any":
+            return np.ones(len(self), bool)
+        found = np.array([(tags[k].tag if k in tags else None) or "" for k in keys], dtype=object)
+        if wanted == "tagged":
+            return found != ""
+        if wanted == "untagged":
+            return found == ""
+        return found == wanted
 
     def record(self, i: int, recording_id: Callable[[str], str | None]) -> dict:
         t = self.table

@@ -3,6 +3,7 @@
 // worse than A; a slider through a run's epoch checkpoints on one frame.
 
 import { ApiError, getJSON, query } from "./api.js";
+import { lineChart } from "./charts.js";
 import { appendHTML, html, joinHtml, setHTML } from "./html.js";
 import { emit, fmt, on, state } from "./state.js";
 
@@ -134,8 +135,29 @@ async function refreshTable() {
   });
   document.getElementById("cmp-table").dataset.evals = ids.join(",");
   tableNote.textContent = `${ids.length} evaluation${ids.length > 1 ? "s" : ""} in ${table.rows.length} row${table.rows.length > 1 ? "s" : ""}.`;
+  drawPointPlot(table.rows, ids);
+}
+
+// The paper's point plot of Table I, drawn here: per row its median E_uv and E_psi with the 95% CI
+// as an error bar, titled with the splits the evaluations are of.
+function drawPointPlot(rows, ids) {
+  const splits = [...new Set(state.evals.filter((e) => ids.includes(e.id)).map((e) => e.split))];
+  plot.querySelector("h4").textContent = `Median errors on visible samples of split${splits.length > 1 ? "s" : ""} ${splits.join(", ")} (95% CI)`;
   plot.hidden = false;
-  await loadImage(plot, "compare/plot", { eval: ids });
+  const ticks = (u, values) => values.map((v) => (Number.isInteger(v) && v >= 1 && v <= rows.length ? String(v) : ""));
+  for (const [id, column, unit, colour] of [["cmp-plot-uv", "E_uv", "px", "#4ea3f0"], ["cmp-plot-psi", "E_psi", "deg", "#f0954e"]]) {
+    const points = rows.map((r, k) => [k + 1, r[column]]);
+    lineChart(document.getElementById(id), [{
+      name: `median ${column} [${unit}]`, colour, kind: "whiskers", pick: true, points,
+      lo: rows.map((r) => r[`${column}_lo`]), hi: rows.map((r) => r[`${column}_hi`]),
+    }], {
+      xLabel: "row of Table I", yLabel: `median ${column} [${unit}]`, xMin: 0.5, xMax: rows.length + 0.5, height: 200, xValues: ticks,
+      describe: (hit) => {
+        const r = rows[hit.index];
+        return `${hit.index + 1}. ${r.model}: ${fmt(r[column])} ${unit} [${fmt(r[`${column}_lo`])}, ${fmt(r[`${column}_hi`])}]`;
+      },
+    });
+  }
 }
 
 // --- two checkpoints, one frame ---

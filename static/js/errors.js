@@ -1,9 +1,11 @@
 // The per-sample error browser: server-side filtering, sorting and paging of an evaluation's
-// table; clicking a row opens that frame in the viewer.
+// table, a thumbnail per row, per-sample tags (good / bad / review and a note, stored on the
+// server) with a filter and an exclusion-list export; clicking a row opens that frame in the
+// viewer. The filters live in the URL hash (state.setFilters; main.js writes and reads it).
 
-import { getJSON } from "./api.js";
-import { html, setHTML } from "./html.js";
-import { emit, fmt, setStatus, state } from "./state.js";
+import { getJSON, query, sendJSON } from "./api.js";
+import { html, setHTML, sitePath } from "./html.js";
+import { emit, fmt, on, setFilters, setStatus, state } from "./state.js";
 
 const evalSelect = document.getElementById("eval");
 const recordingFilter = document.getElementById("f-recording");
@@ -13,6 +15,10 @@ const head = table.querySelector("thead");
 const body = table.querySelector("tbody");
 const label = document.getElementById("pg-label");
 const sizeSelect = document.getElementById("pg-size");
+const tagFilter = document.getElementById("f-tag");
+const exportResult = document.getElementById("tag-export-result");
+const TAGS = ["good", "bad", "review"];
+const THUMB_WIDTH = 96; // px: the frame endpoint's smallest widths are cheap to decode and send
 
 const view = { eval: null, sort: "E_uv", desc: true, offset: 0, total: 0, leds: [] };
 let seq = 0;
@@ -31,7 +37,8 @@ const BASE_COLUMNS = [
 ];
 
 function columns() {
-  return [...BASE_COLUMNS, ...view.leds.map((k) => [`led_err_${k}`, `err ${k}`, `led_err_${k}`, true])];
+  return [...BASE_COLUMNS, ...view.leds.map((k) => [`led_err_${k}`, `err ${k}`, `led_err_${k}`, true]),
+    ["tag", "Tag", null, false], ["note", "Note", null, false]];
 }
 
 export function setEvals(evals) {
@@ -46,11 +53,15 @@ export function setEvals(evals) {
 export function selectEval(id) {
   view.eval = id;
   evalSelect.value = id;
-  const ev = state.evals.find((e) => e.id === id);
-  const options = (ev?.recordings || []).map((r) => html`<option value="${r}">${r}</option>`);
-  setHTML(recordingFilter, html`<option value="">all</option>${options}`);
+  fillRecordings();
   view.offset = 0;
   refresh();
+}
+
+function fillRecordings() {
+  const ev = state.evals.find((e) => e.id === view.eval);
+  const options = (ev?.recordings || []).map((r) => html`<option value="${r}">${r}</option>`);
+  setHTML(recordingFilter, html`<option value="">all</option>${options}`);
 }
 
 function ranges() {
@@ -76,6 +87,7 @@ export async function refresh() {
       visible_only: visibleOnly.checked,
       recording: recordingFilter.value || undefined,
       range: ranges(),
+      tag: tagFilter.value,
     });
     if (mine !== seq) return;
     view.total = page.total;
@@ -84,6 +96,21 @@ export async function refresh() {
   } catch (err) {
     setStatus(err.message, true);
   }
+}
+
+// The recording's cell: a lazily loaded small frame (ground truth only: no network runs for a
+// thumbnail) beside the recording's name.
+function frameCell(r) {
+  if (!r.recording) return html`<td class="frame-cell"><span class="thumb na">—</span>${r.recording_name}</td>`;
+  const src = `/api/frame${query({ recording: r.recording, row: r.row, overlays: "gt", width: THUMB_WIDTH })}`;
+  return html`<td class="frame-cell"><img class="thumb" loading="lazy" decoding="async" alt="" width="${THUMB_WIDTH}" src="${src}">${r.recording_name}</td>`;
+}
+
+function tagCell(r) {
+  if (!r.recording) return html`<td class="na">—</td><td></td>`;
+  const options = TAGS.map((t) => html`<option value="${t}"${t === r.tag ? html` selected` : ""}>${t}</option>`);
+  return html`<td><select data-tag class="tag-${r.tag || "none"}" title="tag this sample"><option value="">—</option>${options}</select></td>
+    <td><input type="text" data-note maxlength="500" placeholder="note" value="${r.note}" title="a note on this sample (Enter saves)"></td>`;
 }
 
 function cell(key, value) {
@@ -104,8 +131,9 @@ function render(page) {
   });
   setHTML(head, html`<tr>${titles}</tr>`);
   const rows = page.rows.map((r, n) => {
-    const values = cols.map(([key]) => cell(key, key.startsWith("led_err_") ? r.led_errs[key.slice(8)] : r[key]));
-    return html`<tr data-index="${n}" data-row="${r.row}" data-recording="${r.recording || ""}" data-camera="${r.camera}" data-peer="${r.peer}">${values}</tr>`;
+    const values = cols.filter(([key]) => !["recording_name", "tag", "note"].includes(key))
+      .map(([key]) => cell(key, key.startsWith("led_err_") ? r.led_errs[key.slice(8)] : r[key]));
+    return html`<tr data-index="${n}" data-row="${r.row}" data-recording="${r.recording || ""}" data-camera="${r.camera}" data-peer="${r.peer}" data-tag="${r.tag || ""}">${frameCell(r)}${values}${tagCell(r)}</tr>`;
   });
   setHTML(body, html`${rows}`);
   const size = Number(sizeSelect.value);
@@ -125,12 +153,13 @@ head.addEventListener("click", (event) => {
     view.desc = ["E_uv", "E_psi", "led_err"].includes(view.sort) || view.sort.startsWith("led_err_");
   }
   view.offset = 0;
+  setFilters(currentFilters());
   refresh();
 });
 
 body.addEventListener("click", (event) => {
   const tr = event.target.closest("tr");
-  if (!tr) return;
+  if (!tr || event.target.closest("select, input")) return; // tagging, not opening
   const ev = state.evals.find((e) => e.id === view.eval);
   if (!tr.dataset.recording) {
     setStatus("this sample's recording is not in the data folder", true);
@@ -145,10 +174,92 @@ body.addEventListener("click", (event) => {
   });
 });
 
+// --- tags ---
+
+async function saveTag(tr) {
+  const select = tr.querySelector("select[data-tag]");
+  const note = tr.querySelector("input[data-note]");
+  try {
+    const saved = await sendJSON("PUT", "tags", {
+      recording: tr.dataset.recording, row: Number(tr.dataset.row), tag: select.value || null, note: note.value,
+    });
+    tr.dataset.tag = saved.tag || "";
+    select.className = `tag-${saved.tag || "none"}`;
+    setStatus(`row ${saved.row}: ${saved.tag ? `tagged ${saved.tag}` : "no tag"}${saved.note ? ` · ${saved.note}` : ""}`);
+  } catch (err) {
+    setStatus(err.message, true);
+  }
+}
+
+body.addEventListener("change", (event) => {
+  const tr = event.target.closest("tr");
+  if (tr && event.target.matches("select[data-tag], input[data-note]")) saveTag(tr);
+});
+body.addEventListener("keydown", (event) => {
+  if (event.key === "Enter" && event.target.matches("input[data-note]")) event.target.blur(); // blur fires change
+});
+
+async function exportExclusions() {
+  const tags = document.getElementById("tag-export-review").checked ? ["bad", "review"] : ["bad"];
+  exportResult.replaceChildren();
+  try {
+    const file = await sendJSON("POST", "tags/exclusions", { tags, recording: recordingFilter.value || null });
+    const link = document.createElement("a");
+    link.href = sitePath(file.download_url);
+    link.textContent = file.name;
+    link.download = file.name;
+    exportResult.append(`${file.rows} row${file.rows === 1 ? "" : "s"} tagged ${tags.join(" or ")} → runs/${file.id} (`, link,
+      "); the Train form offers it for data.exclude");
+    exportResult.dataset.file = file.id;
+    emit("exclusions"); // the Train form offers the new list
+  } catch (err) {
+    exportResult.textContent = err.message;
+  }
+}
+document.getElementById("tag-export").addEventListener("click", exportExclusions);
+
+// --- filters, and their place in the URL hash ---
+
+function currentFilters() {
+  const out = { eval: view.eval, tag: tagFilter.value === "any" ? "" : tagFilter.value, recording: recordingFilter.value };
+  out.visible = visibleOnly.checked ? "" : "0"; // the default (visible only) is left out
+  out.sort = view.sort === "E_uv" && view.desc ? "" : `${view.sort}:${view.desc ? "desc" : "asc"}`;
+  document.querySelectorAll(".filters .range").forEach((el) => {
+    const lo = el.querySelector('[data-bound="lo"]').value;
+    const hi = el.querySelector('[data-bound="hi"]').value;
+    out[el.dataset.col] = lo !== "" || hi !== "" ? `${lo}:${hi}` : "";
+  });
+  return out;
+}
+
+// Filters from a link: the controls take them, then the table reloads.
+function applyFilters(filters) {
+  if (filters.eval && filters.eval !== view.eval && state.evals.some((e) => e.id === filters.eval)) {
+    view.eval = filters.eval;
+    evalSelect.value = filters.eval;
+    fillRecordings();
+  }
+  tagFilter.value = ["tagged", "untagged", ...TAGS].includes(filters.tag) ? filters.tag : "any";
+  visibleOnly.checked = filters.visible !== "0";
+  recordingFilter.value = [...recordingFilter.options].some((o) => o.value === filters.recording) ? filters.recording : "";
+  const [sort, direction] = (filters.sort || "E_uv:desc").split(":");
+  view.sort = sort;
+  view.desc = direction !== "asc";
+  document.querySelectorAll(".filters .range").forEach((el) => {
+    const [lo = "", hi = ""] = (filters[el.dataset.col] || "").split(":");
+    el.querySelector('[data-bound="lo"]').value = lo;
+    el.querySelector('[data-bound="hi"]').value = hi;
+  });
+  view.offset = 0;
+  refresh();
+}
+on("filters", applyFilters);
+
 function changed() {
   clearTimeout(debounce);
   debounce = setTimeout(() => {
     view.offset = 0;
+    setFilters(currentFilters());
     refresh();
   }, 250);
 }
@@ -156,8 +267,12 @@ function changed() {
 document.querySelectorAll(".filters .range input").forEach((el) => el.addEventListener("input", changed));
 visibleOnly.addEventListener("change", changed);
 recordingFilter.addEventListener("change", changed);
+tagFilter.addEventListener("change", changed);
 sizeSelect.addEventListener("change", changed);
-evalSelect.addEventListener("change", () => selectEval(evalSelect.value));
+evalSelect.addEventListener("change", () => {
+  selectEval(evalSelect.value);
+  setFilters(currentFilters());
+});
 document.getElementById("f-clear").addEventListener("click", () => {
   document.querySelectorAll(".filters .range input").forEach((el) => { el.value = ""; });
   changed();

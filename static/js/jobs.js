@@ -5,7 +5,7 @@
 import { ApiError, getJSON } from "./api.js";
 import { lineChart } from "./charts.js";
 import { html, setHTML } from "./html.js";
-import { emit, fmt, on, setStatus } from "./state.js";
+import { emit, fmt, on, setStatus, state } from "./state.js";
 
 const tbody = document.querySelector("#jobs-table tbody");
 const empty = document.getElementById("jobs-empty");
@@ -34,11 +34,20 @@ function duration(seconds) {
   return h ? `${h}:${String(m).padStart(2, "0")}:${String(r).padStart(2, "0")}` : `${m}:${String(r).padStart(2, "0")}`;
 }
 
-function when(unix) {
+// Wall-clock seconds from the job's start to its end (or now): the one figure the list's
+// "Took" and the detail's elapsed time both show.
+export function jobSeconds(job, now = Date.now() / 1000) {
+  if (!job.started_at) return null;
+  return Math.max(0, (job.finished_at || now) - job.started_at);
+}
+
+// Short enough for the list's column: the time today, else month, day and time.
+function when(unix, short = false) {
   if (!unix) return "—";
   const d = new Date(unix * 1000);
   const today = new Date().toDateString() === d.toDateString();
-  return today ? d.toLocaleTimeString() : d.toLocaleString();
+  if (today) return d.toLocaleTimeString([], { hour: "2-digit", minute: "2-digit", second: short ? undefined : "2-digit" });
+  return short ? d.toLocaleString([], { month: "short", day: "numeric", hour: "2-digit", minute: "2-digit" }) : d.toLocaleString();
 }
 
 function percent(job) {
@@ -67,10 +76,9 @@ async function refreshList() {
     tr.dataset.job = job.id;
     tr.dataset.state = job.state;
     tr.classList.toggle("selected", job.id === live.id);
-    const took = job.started_at ? (job.finished_at || Date.now() / 1000) - job.started_at : null;
-    setHTML(tr, html`<td class="mono">${job.id}</td><td>${job.kind}</td><td>${job.name}</td>
+    setHTML(tr, html`<td class="mono">${job.id}</td><td>${job.kind}</td><td class="name" title="${job.name}">${job.name}</td>
       <td><span class="badge state-${job.state}">${job.state}</span></td><td class="num">${percent(job)}</td>
-      <td>${when(job.created_at)}</td><td class="num">${duration(took)}</td>`);
+      <td data-col="created" title="${when(job.created_at)}">${when(job.created_at, true)}</td><td class="num" data-col="took">${duration(jobSeconds(job))}</td>`);
     tr.addEventListener("click", () => selectJob(job.id));
     tbody.append(tr);
   }
@@ -133,11 +141,13 @@ function mergeEpochs(rows, news) {
   return [...byEpoch.values()].sort((a, b) => a.epoch - b.epoch);
 }
 
+const KIND_TITLES = { train: "Training", eval: "Evaluation", audit: "Audit" };
+
 function renderJob(job) {
   live.job = job;
   detail.dataset.state = job.state;
   detail.dataset.kind = job.kind;
-  document.getElementById("job-title").textContent = `${job.kind === "train" ? "Training" : "Evaluation"} ${job.name}`;
+  document.getElementById("job-title").textContent = `${KIND_TITLES[job.kind] || job.kind} ${job.name}`;
   const stateEl = document.getElementById("job-state");
   stateEl.textContent = job.cancel_requested && job.state === "running" ? "cancelling" : job.state;
   stateEl.className = `badge state-${job.state}`;
@@ -150,9 +160,11 @@ function renderJob(job) {
   const facts = [["job", job.id], ["state", job.state]];
   if (job.kind === "train" && p) {
     facts.push(["phase", p.phase], ["epoch", `${p.epoch || "—"} / ${p.epochs}`], ["step", p.steps ? `${p.step} / ${p.steps}` : "—"],
-      ["loss", fmt(p.loss, 4)], ["ETA", job.state === "running" ? duration(p.eta_s) : "—"], ["elapsed", duration(p.elapsed_s)]);
+      ["loss", fmt(p.loss, 4)], ["ETA", job.state === "running" ? duration(p.eta_s) : "—"], ["elapsed", duration(jobSeconds(job))]);
+  } else if (job.kind === "audit" && p) {
+    facts.push(["phase", p.phase], ["rows predicted", p.steps ? `${p.step} / ${p.steps}` : "—"], ["elapsed", duration(jobSeconds(job))]);
   } else if (p) {
-    facts.push(["phase", p.phase], ["elapsed", duration(p.elapsed_s)]);
+    facts.push(["phase", p.phase], ["elapsed", duration(jobSeconds(job))]);
   }
   facts.push(["created", when(job.created_at)], ["exit code", job.exit_code ?? "—"], ["pid", job.pid ?? "—"]);
   if (job.resumed_from) facts.push(["resumes", job.resumed_from]);
@@ -180,7 +192,10 @@ function renderJob(job) {
   buttons.resume.disabled = !(job.resumable || resumeEpochs.value);
   const checkpoint = job.outputs.best || job.outputs.last;
   buttons.evaluate.hidden = !train || !checkpoint;
-  buttons.open.hidden = !(train ? checkpoint : job.state === "succeeded");
+  const audit = job.kind === "audit";
+  buttons.open.hidden = !(train ? checkpoint : job.state === "succeeded" && (audit ? job.outputs.audit_of : job.config?.checkpoint));
+  buttons.open.title = train ? "open the checkpoint in the viewer"
+    : audit ? "open its findings in the Audit tab" : "open the evaluated checkpoint in the viewer, on the evaluation's first recording";
   document.getElementById("job-curves").hidden = !train;
   renderOutputs(job);
   drawCurves();
@@ -234,17 +249,25 @@ function drawCurves() {
   // Epochs over all of a recipe's stages (progress.json counts them), else the config's own.
   const total = live.job.progress?.epochs || live.job.config?.optim?.epochs || 1;
   const calibrated = epochs.some((r) => r.val_loss_calibrated != null);
+  // x from 0 to the last epoch: a one-epoch run's points sit at x = 1, inside the padded range.
   lineChart(document.getElementById("curve-loss"), [
-    { name: "step loss", colour: "#4e7fb0", points: steps, width: 1 },
+    { name: "step loss", colour: "#4e7fb0", points: steps, width: 1, dots: steps.length === 1 },
     { name: "train", colour: "#5aa9ff", points: epochs.map((r) => [r.epoch, r.train_loss]), dots: true },
     { name: "validation", colour: "#f0954e", points: epochs.map((r) => [r.epoch, r.val_loss]), dots: true },
     ...(calibrated ? [{ name: "validation, calibrated", colour: "#5adc5a", points: epochs.map((r) => [r.epoch, r.val_loss_calibrated]), dots: true }] : []),
-  ], { xLabel: "epoch", xMax: total });
-  lineChart(document.getElementById("curve-metrics"), [
+  ], { xLabel: "epoch", xMin: 0, xMax: total });
+  drawMetrics(document.getElementById("curve-metrics"), epochs, total, calibrated);
+}
+
+// Validation E_uv (left axis) and E_psi (right axis, its full 0..180 deg scale) per epoch: a
+// single epoch's two values then sit at their own heights, not both at the top of ranges made of
+// themselves.
+export function drawMetrics(el, epochs, total, calibrated = false) {
+  lineChart(el, [
     { name: "E_uv [px]", colour: "#4ea3f0", points: epochs.map((r) => [r.epoch, r.val_E_uv_px640]), dots: true },
     { name: "E_psi [deg]", colour: "#f0954e", points: epochs.map((r) => [r.epoch, r.val_E_psi_deg]), dots: true, axis: "right" },
   ], {
-    xLabel: "epoch", xMax: total,
+    xLabel: "epoch", xMin: 0, xMax: total, yLabel: "E_uv [px]", rightLabel: "E_psi [deg]", rightRange: [0, 180],
     empty: calibrated ? "a Pretext run sees no pose label: evaluate its checkpoint for E_uv and E_psi" : "metrics come once an epoch ends",
   });
 }
@@ -302,8 +325,19 @@ buttons.open.addEventListener("click", () => {
   const job = live.job;
   if (!job) return;
   if (job.kind === "train") emit("open-checkpoint", job.outputs.best || job.outputs.last);
-  else emit("compare-eval", job.outputs.eval);
+  else if (job.kind === "audit") emit("open-audit", { recording: job.outputs.audit_of });
+  else openEvaluation(job);
 });
+
+// An evaluation job in the viewer: its checkpoint on the first recording it covered (from the
+// evaluation's listing), else on the recording shown.
+function openEvaluation(job) {
+  const ev = state.evals.find((e) => e.id === job.outputs.eval);
+  const recording = ev?.recordings.find((id) => state.recordings.some((r) => r.id === id));
+  const checkpoint = ev?.checkpoint || job.config.checkpoint;
+  if (recording) emit("open", { recording, row: null, checkpoint });
+  else emit("open-checkpoint", checkpoint);
+}
 
 on("job-launched", async (job) => {
   emit("select-tab", "jobs");
