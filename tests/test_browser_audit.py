@@ -105,6 +105,12 @@ def test_review_one_by_one_with_keys_and_see_the_led_overlay(page, site: AuditSi
     assert stored[first["id"]] == "bad_label" and stored[second["id"]] == "fine"
     total = len(findings_in_table(page))
     chip(page, "led_label", f"{total - 2} open")  # the counts follow the reviews
+    # A ticked selection box keeps the focus, and the review keys keep working.
+    box = page.locator("#audit-table tbody tr[data-index='3'] input[type=checkbox]")
+    box.click()
+    page.keyboard.press("u")
+    page.wait_for_selector("#audit-table tbody tr[data-index='3'] .v-unsure")
+    box.click()  # untick, so the next tests start with no selection
 
 
 def chip(page, kind: str, text: str) -> None:

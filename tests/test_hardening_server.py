@@ -408,10 +408,10 @@ def small_disk(folder: Path, size: str = "2m") -> Iterator[Path]:
 
 
 def fill(folder: Path) -> None:
-    with open(folder / "filler", "wb") as f, contextlib.suppress(OSError):
+    # Unbuffered: a write that did not fit leaves nothing for close() to fail on.
+    with open(folder / "filler", "wb", buffering=0) as f, contextlib.suppress(OSError):
         while True:
             f.write(b"\0" * 65536)
-            f.flush()
 
 
 def test_jobs_on_a_full_disk_list_launch_507_and_leave_no_temporary_files(

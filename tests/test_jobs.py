@@ -29,6 +29,7 @@ from app.db import connect, migrate, opened
 from app.jobs import procs
 from app.jobs.forms import Launcher, eval_form, merge, train_form
 from app.jobs.runner import error_line, job_command
+from app.jobs.store import MIGRATIONS as JOB_MIGRATIONS
 from app.jobs.store import JobNotFound, JobStateError, JobStore
 from app.jobs.watch import epoch_rows, read_jsonl, read_new_text, training_progress
 from app.main import create_app
@@ -162,7 +163,7 @@ def test_db_is_wal_and_migrations_run_once_per_component(tmp_path: Path) -> None
     JobStore(path)  # a second component shares the file and the version table
     with opened(path) as conn:
         versions = dict(conn.execute("SELECT component, version FROM schema_version").fetchall())
-    assert versions == {"audit": 2, "job": 1}
+    assert versions == {"audit": 2, "job": len(JOB_MIGRATIONS)}
 
 
 def test_a_failed_migration_step_leaves_the_old_version(tmp_path: Path) -> None:

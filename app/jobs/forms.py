@@ -21,7 +21,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from app.db import db_path
 from app.paths import NotListed, PathRefused, resolve_id
+from ledpretext.audit.run import AuditConfig
 from ledpretext.checkpoint import load_checkpoint
 from ledpretext.config import TrainConfig
 from ledpretext.configio import field_docs, from_dict, to_dict
@@ -38,7 +40,9 @@ HIDDEN: dict[type, frozenset[str]] = {
     TrainConfig: frozenset({"run_dir", "resume", "progress"}),
     ModelConfig: frozenset({"n_leds"}),  # the recordings' LED count (checked if given)
     EvalConfig: frozenset({"out_dir", "progress"}),
+    AuditConfig: frozenset({"store", "progress"}),
 }
+AUDITS_KEY = "audits"  # audit jobs' keys below the runs folder (they write the SQLite store only)
 # Free-text fields that only take a few values.
 CHOICES: dict[str, tuple[str, ...]] = {
     "recipe": recipe_names(),
@@ -213,7 +217,8 @@ def refuse_hidden(cls: type, given: dict[str, Any], prefix: str = "") -> None:
         "run_dir": "is set by the run name ('name')",
         "out_dir": "is set by the evaluation name ('name')",
         "resume": "is the Resume action of a job, not a field",
-        "progress": "is off for jobs: their progress goes to progress.json",
+        "progress": "is set by the launcher: a job's progress goes to its log or progress.json",
+        "store": "is the runs folder's SQLite store, where the Audit tab reads findings",
     }
     for key, value in given.items():
         if key in HIDDEN.get(cls, ()) and key != "n_leds":
@@ -358,6 +363,37 @@ class Launcher:
         config.out_dir = self.output_dir(out, "name")
         return name, config, out
 
+    # --- audit ---
+
+    def audit_config(self, name: str | None, given: Any) -> tuple[str, AuditConfig, str, str, Path]:
+        """(job name, config, the job's key below the runs folder, recording id and file) of an
+        audit of
+        `given["recording"]` with `given["checkpoint"]` (a checkpoint id or a list of them) and
+        any other AuditConfig field; its findings go to the runs folder's SQLite store."""
+        if not isinstance(given, dict):
+            raise ConfigError("expected an object of config fields", field="config")
+        given = dict(given)
+        recording_id = given.pop("recording", None)
+        path = Path(self.recording(recording_id, "recording"))
+        refuse_hidden(AuditConfig, given)
+        checkpoints = given.get("checkpoint", [])
+        if isinstance(checkpoints, str):
+            checkpoints = [checkpoints]
+        if not isinstance(checkpoints, list):
+            raise ConfigError(f"expected checkpoint ids, got {checkpoints!r}", field="checkpoint")
+        given["checkpoint"] = [str(self._checkpoint(c, "checkpoint")) for c in checkpoints]
+        config = from_dict(AuditConfig, merge(default_dict(AuditConfig), given))
+        config.store = db_path(self.runs_dir)  # where the Audit tab reads findings
+        config.progress = True  # the prediction's progress bar in the log is the job's progress
+        config.validate()
+        key = f"{AUDITS_KEY}/{path.stem}"  # one audit of a recording at a time
+        if self.busy(key):
+            raise ConfigError(
+                f"an audit of {recording_id} is already queued or running", field="recording"
+            )
+        name = check_name(name or f"audit-{path.stem}-{time.strftime('%Y%m%d-%H%M%S')}"[:80])
+        return name, config, key, str(recording_id), path
+
     def output_dir(self, out: str, field: str) -> Path:
         """The folder `out` (runs-relative) a job writes, refused when a symlink on the way
         leads it out of the runs folder: the job would write through it."""
@@ -442,3 +478,23 @@ def default_eval_name(checkpoint: Path, config: EvalConfig) -> str:
     if config.recordings:
         parts.append("+".join(Path(p).stem for p in config.recordings))
     return re.sub(r"[^A-Za-z0-9._-]", "_", "-".join(parts))[:80]
+
+
+def audit_argv(config: dict[str, Any]) -> list[str]:
+    """The `ledpretext audit` arguments of an audit job's stored config: the recording, then a
+    flag for each AuditConfig field that differs from its default (tyro's spelling)."""
+    audit = from_dict(AuditConfig, config["config"])
+    defaults = AuditConfig()
+    argv = [config["recording_file"]]
+    for f in dataclasses.fields(AuditConfig):
+        value = getattr(audit, f.name)
+        if value == getattr(defaults, f.name):
+            continue
+        flag = "--" + f.name.replace("_", "-")
+        if isinstance(value, bool):
+            argv.append(flag if value else f"--no-{f.name.replace('_', '-')}")
+        elif isinstance(value, tuple):
+            argv += [flag, *(str(v) for v in value)] if value else []
+        else:
+            argv += [flag, str(value)]
+    return argv

@@ -1,7 +1,7 @@
 """The runner: starts queued jobs as processes of the project's own CLI and sees them to the end.
 
-Each job is `python -m ledpretext.cli train|eval --config-file <its config>` in a session of its
-own, its output captured to its log file, so a crash (or a bad config) cannot take the server
+Each job is `python -m ledpretext.cli train|eval --config-file <its config>` (an audit:
+`ledpretext audit <recording>` and its flags) in a session of its own, its output captured to its log file, so a crash (or a bad config) cannot take the server
 down and the server's Ctrl-C does not reach it. At most `max_parallel` jobs run at once over the
 runs folder. Jobs outlive a server that stops; the next server started on the runs folder
 reconciles: a job whose process still runs is adopted and watched again, one whose process is
@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shlex
 import signal
 import subprocess
@@ -25,6 +26,7 @@ from typing import Any
 
 import ledpretext
 from app.jobs import procs
+from app.jobs.forms import audit_argv
 from app.jobs.store import JobRecord, JobStore, State
 from app.jobs.watch import open_own, read_json
 from app.paths import id_of, list_ids
@@ -40,6 +42,8 @@ def job_dir(runs_dir: Path, job_id: str) -> Path:
 
 
 def job_command(job: JobRecord, config_path: Path, python: str = sys.executable) -> list[str]:
+    if job.kind == "audit":  # `ledpretext audit` takes flags (the config file is kept, for reading)
+        return [python, "-m", "ledpretext.cli", "audit", *audit_argv(job.config)]
     return [python, "-m", "ledpretext.cli", job.kind, "--config-file", str(config_path)]
 
 
@@ -280,6 +284,9 @@ def collect_outputs(job: JobRecord, runs_dir: Path) -> dict[str, Any]:
         progress = read_json(folder / "progress.json")
         if progress is not None:
             out["progress"] = progress
+    elif job.kind == "audit":
+        out["audit_of"] = job.config.get("recording")
+        out |= audit_result(Path(runs_dir) / job.log_path)
     else:
         out["eval"] = job.out_dir
         summary = read_json(folder / "summary.json")
@@ -293,6 +300,8 @@ def collect_outputs(job: JobRecord, runs_dir: Path) -> dict[str, Any]:
 def finished_outputs(job: JobRecord, runs_dir: Path) -> bool:
     """Whether a job's outputs are complete (for a process whose exit code nobody saw)."""
     folder = Path(runs_dir) / job.out_dir
+    if job.kind == "audit":
+        return "audit_run" in audit_result(Path(runs_dir) / job.log_path)
     if job.kind == "train":
         progress = read_json(folder / "progress.json") or {}
         epochs = job.config.get("optim", {}).get("epochs")
@@ -300,6 +309,35 @@ def finished_outputs(job: JobRecord, runs_dir: Path) -> bool:
     summary = folder / "summary.json"
     started = job.started_at or job.created_at
     return summary.is_file() and summary.stat().st_mtime >= started
+
+
+# `ledpretext audit`'s last line but its details, and its prediction's progress bar (tqdm).
+AUDIT_DONE = re.compile(r"audit of .*?: (\d+) findings \(run (\d+) in ")
+AUDIT_BAR = re.compile(r"predict:\s+\d+%\|[^|]*\|\s*(\d+)/(\d+)")
+
+
+def _log_tail(log_path: Path, max_bytes: int = 64 * 1024) -> str:
+    try:
+        with open_own(log_path) as f:
+            f.seek(max(0, log_path.stat().st_size - max_bytes))
+            return f.read().decode("utf-8", errors="replace")
+    except OSError:
+        return ""
+
+
+def audit_result(log_path: Path) -> dict[str, int]:
+    """The audit run id and finding count an audit job's log reports (empty: not finished)."""
+    found = AUDIT_DONE.findall(_log_tail(log_path))
+    if not found:
+        return {}
+    findings, run = found[-1]
+    return {"audit_run": int(run), "findings": int(findings)}
+
+
+def audit_bar(log_path: Path) -> tuple[int, int] | None:
+    """(rows predicted, rows to predict) from the last progress bar in an audit job's log."""
+    found = AUDIT_BAR.findall(_log_tail(log_path, 8 * 1024))
+    return (int(found[-1][0]), int(found[-1][1])) if found else None
 
 
 def error_line(log_path: Path, max_bytes: int = 64 * 1024) -> str | None:

@@ -17,7 +17,7 @@ import anyio
 
 from app.db import db_path
 from app.jobs.forms import Launcher
-from app.jobs.runner import JOBS_DIR, Runner, collect_outputs
+from app.jobs.runner import JOBS_DIR, Runner, audit_bar, collect_outputs
 from app.jobs.store import TERMINAL, JobRecord, JobStateError, JobStore, new_job_id
 from app.jobs.watch import (
     Progress,
@@ -86,9 +86,14 @@ class Jobs:
         eval_name, cfg, out_dir = self.launcher.eval_config(name, config)
         return Checked("eval", eval_name, out_dir, to_dict(cfg))
 
+    def check_audit(self, name: str | None, config: Any) -> Checked:
+        audit_name, cfg, key, recording, path = self.launcher.audit_config(name, config)
+        stored = {"recording": recording, "recording_file": str(path), "config": to_dict(cfg)}
+        return Checked("audit", audit_name, key, stored)
+
     def submit(self, checked: Checked, resumed_from: str | None = None) -> JobRecord:
         job_id = new_job_id()
-        metrics = "metrics.jsonl" if checked.kind == "train" else "summary.json"
+        metrics = {"train": "metrics.jsonl", "eval": "summary.json"}.get(checked.kind)
         # The job's folder first: on a full disk the launch fails before a job is queued.
         (self.runs_dir / JOBS_DIR / job_id).mkdir(parents=True, exist_ok=True)
         job = self.store.create(
@@ -97,7 +102,7 @@ class Jobs:
             checked.config,
             out_dir=checked.out_dir,
             log_path=f"{JOBS_DIR}/{job_id}/log.txt",
-            metrics_path=f"{checked.out_dir}/{metrics}",
+            metrics_path=None if metrics is None else f"{checked.out_dir}/{metrics}",
             resumed_from=resumed_from,
             job_id=job_id,
         )
@@ -194,6 +199,8 @@ class Jobs:
     def progress(self, job: JobRecord, outputs: dict[str, Any], now: float) -> Progress | None:
         if job.state == "queued":
             return None
+        if job.kind == "audit":
+            return audit_progress(job, self.runs_dir, now)
         if job.kind == "eval":
             done = job.state == "succeeded"
             return Progress(
@@ -335,6 +342,27 @@ def _json_safe(value: Any) -> Any:
     if isinstance(value, list | tuple):
         return [_json_safe(v) for v in value]
     return value
+
+
+def audit_progress(job: JobRecord, runs_dir: Path, now: float) -> Progress:
+    """An audit's progress: its prediction's progress bar (most of its time), then the audits."""
+    done = job.state == "succeeded"
+    bar = audit_bar(runs_dir / job.log_path) if job.state == "running" else None
+    step, steps = bar or (0, 0)
+    if done:
+        phase, fraction = "done", 1.0
+    elif job.state != "running":
+        phase, fraction = job.state, 0.0
+    elif bar is None:
+        phase, fraction = "loading", 0.0
+    elif step < steps:
+        phase, fraction = "predicting", 0.9 * step / max(steps, 1)
+    else:
+        phase, fraction = "auditing", 0.9
+    return Progress(
+        phase=phase, epoch=0, epochs=0, step=step, steps=steps, loss=None, fraction=fraction,
+        eta_s=0.0 if done else None, elapsed_s=_elapsed(job, now), updated_at=None,
+    )  # fmt: skip
 
 
 def _elapsed(job: JobRecord, now: float) -> float | None:

@@ -1,4 +1,4 @@
-"""The job store: every training and evaluation job the dashboard launched, in SQLite.
+"""The job store: every training, evaluation and audit job the dashboard launched, in SQLite.
 
 A job's life is a small state machine; every change is one guarded UPDATE, so two threads (or
 two servers on one runs folder) can never both start a job or both finish it:
@@ -22,9 +22,9 @@ from typing import Any, Literal
 
 from app.db import migrate, opened
 
-Kind = Literal["train", "eval"]
+Kind = Literal["train", "eval", "audit"]
 State = Literal["queued", "running", "succeeded", "failed", "cancelled"]
-KINDS: tuple[Kind, ...] = ("train", "eval")
+KINDS: tuple[Kind, ...] = ("train", "eval", "audit")
 STATES: tuple[State, ...] = ("queued", "running", "succeeded", "failed", "cancelled")
 ACTIVE: frozenset[str] = frozenset({"queued", "running"})
 TERMINAL: frozenset[str] = frozenset({"succeeded", "failed", "cancelled"})
@@ -61,6 +61,41 @@ MIGRATIONS: tuple[str, ...] = (
         note TEXT,                       -- one line: what else happened (adopted after a restart)
         resumed_from TEXT REFERENCES job (id)
     );
+    CREATE INDEX job_state_created ON job (state, created_at);
+    CREATE INDEX job_out_dir ON job (out_dir);
+    """,
+    # 1 -> 2: audit jobs. SQLite cannot change a CHECK: the table is copied into a new one whose
+    # kind the store checks (KINDS) instead; the old table is renamed first so that the copy's
+    # resumed_from references land on the new table, and checked at the commit.
+    """
+    PRAGMA defer_foreign_keys = ON;
+    ALTER TABLE job RENAME TO job_v1;
+    CREATE TABLE job (
+        id TEXT PRIMARY KEY,
+        kind TEXT NOT NULL,              -- train | eval | audit (KINDS)
+        state TEXT NOT NULL
+            CHECK (state IN ('queued', 'running', 'succeeded', 'failed', 'cancelled')),
+        name TEXT NOT NULL,              -- run name (train), evaluation name (eval), job name (audit)
+        config TEXT NOT NULL,            -- TrainConfig / EvalConfig as JSON; audit: its recording + AuditConfig
+        out_dir TEXT NOT NULL,           -- what it writes (runs-relative); audit: audits/<recording>, a key
+        log_path TEXT NOT NULL,
+        metrics_path TEXT,
+        outputs TEXT NOT NULL DEFAULT '{}',
+        created_at REAL NOT NULL,
+        started_at REAL,
+        finished_at REAL,
+        exit_code INTEGER,
+        pid INTEGER,
+        pid_start INTEGER,
+        cancel_requested INTEGER NOT NULL DEFAULT 0,
+        error TEXT,
+        note TEXT,
+        resumed_from TEXT REFERENCES job (id)
+    );
+    INSERT INTO job SELECT id, kind, state, name, config, out_dir, log_path, metrics_path,
+        outputs, created_at, started_at, finished_at, exit_code, pid, pid_start,
+        cancel_requested, error, note, resumed_from FROM job_v1 ORDER BY created_at;
+    DROP TABLE job_v1;
     CREATE INDEX job_state_created ON job (state, created_at);
     CREATE INDEX job_out_dir ON job (out_dir);
     """,

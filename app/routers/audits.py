@@ -1,8 +1,8 @@
 """The audit review page: findings of a recording's latest audit, reviews, exclusion lists.
 
-Audits are made by `ledpretext audit` (or any caller of `ledpretext.audit.run_audit`) into the
-runs folder's SQLite store; this router reads them, stores reviews, and writes exclusion lists to
-`<runs>/exclusions/`, where the Train form offers them.
+Audits are made by `ledpretext audit` (by hand, or as a job started here, or by any caller of
+`ledpretext.audit.run_audit`) into the runs folder's SQLite store; this router reads them, stores
+reviews, and writes exclusion lists to `<runs>/exclusions/`, where the Train form offers them.
 """
 
 from __future__ import annotations
@@ -10,15 +10,18 @@ from __future__ import annotations
 import datetime
 import urllib.parse
 from pathlib import Path
-from typing import Annotated
+from typing import Annotated, Any
 
 from fastapi import APIRouter, Query
 from fastapi.responses import FileResponse
+from pydantic import BaseModel, Field
 
 from app.db import db_path
 from app.errors import bad_request, not_found
 from app.paths import id_of, list_ids, resolve_id, within
 from app.routers import ServicesDep
+from app.routers.jobs import REFUSALS, jobs_of
+from app.schemas import Job
 from app.schemas_audit import (
     AuditFinding,
     AuditFindingPage,
@@ -119,6 +122,32 @@ def _finding(f: StoredFinding, t0: int, led_names: tuple[str, ...]) -> AuditFind
         overlays=overlays,
         led=led if led in led_names else None,
     )
+
+
+class AuditJobRequest(BaseModel):
+    """An audit to run as a job: a recording, the checkpoints whose predictions it reads."""
+
+    recording: str = Field(description="recording id")
+    checkpoints: list[str] = Field(
+        default_factory=list,
+        description="checkpoint ids (none: only the audits that need no model: mocap, data)",
+    )
+    name: str | None = Field(
+        default=None, description="job name; default: audit-<recording>-<time>"
+    )
+    options: dict[str, Any] = Field(
+        default_factory=dict, description="other `ledpretext audit` options (AuditConfig fields)"
+    )
+
+
+@router.post("/audit/jobs", response_model=Job, status_code=201, responses=REFUSALS)
+def launch_audit(services: ServicesDep, request: AuditJobRequest) -> Job:
+    """Queue `ledpretext audit` of a recording as a job (the job list shows its progress); its
+    findings then open in the Audit tab. Refused (422, the field named) before it starts."""
+    jobs = jobs_of(services)
+    config = {**request.options, "recording": request.recording, "checkpoint": request.checkpoints}
+    job = jobs.submit(jobs.check_audit(request.name, config))
+    return Job(**jobs.view(job))
 
 
 @router.get("/audit/kinds", response_model=list[KindInfo])

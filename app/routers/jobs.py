@@ -96,6 +96,8 @@ def eval_form_schema() -> FormSchema:
 def _check(jobs: Jobs, kind: JobKind, request: JobRequest) -> Checked:
     if kind == "train":
         return jobs.check_train(request.name, request.config)
+    if kind == "audit":
+        return jobs.check_audit(request.name, request.config)
     return jobs.check_eval(request.name, request.config)
 
 

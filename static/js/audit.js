@@ -1,10 +1,11 @@
 // The audit review page: the findings of the current recording's latest audit by kind and score,
 // the frame of the picked finding with the overlays that show it, reviews of one finding or of a
-// selection (stored in the server's SQLite store), and the exclusion list export.
+// selection (stored in the server's SQLite store), the exclusion list export, and an audit of the
+// recording run as a job (followed here; its findings shown when it ends).
 
 import { getJSON, query, sendJSON } from "./api.js";
 import { appendHTML, html, setHTML, sitePath } from "./html.js";
-import { emit, fmt, on, setStatus, state } from "./state.js";
+import { emit, fmt, on, setStatus, state, typingIn } from "./state.js";
 
 const $ = (id) => document.getElementById(id);
 const panel = $("tab-audit");
@@ -299,7 +300,7 @@ frame.addEventListener("load", () => { frame.dataset.shown = frame.dataset.findi
 frame.addEventListener("error", () => { frameNote.textContent = "the frame could not be shown (see the status line)"; });
 
 document.addEventListener("keydown", (event) => {
-  if (!active() || ["INPUT", "SELECT", "TEXTAREA"].includes(event.target.tagName)) return;
+  if (!active() || typingIn(event.target)) return;  // a ticked checkbox keeps the keys working
   const actions = {
     j: () => pick(Math.min(view.current + 1, view.findings.length - 1)),
     ArrowDown: () => pick(Math.min(view.current + 1, view.findings.length - 1)),
@@ -316,5 +317,94 @@ document.addEventListener("keydown", (event) => {
   }
 });
 
-document.querySelector('.tabs button[data-tab="audit"]').addEventListener("click", () => refresh());
+// --- an audit of this recording, run as a job ---
+
+const launchSelect = $("audit-checkpoint");
+const launchButton = $("audit-start");
+const jobNote = $("audit-job");
+const JOB_POLL_MS = 1500;
+const launch = { job: null, timer: null }; // the audit job this page started and is following
+view.launch = launch;
+
+function fillLaunch() {
+  const leds = JSON.stringify(state.recordingInfo?.led_names ?? []);
+  const fits = state.checkpoints.filter((c) => JSON.stringify(c.led_names) === leds);
+  launchSelect.replaceChildren(Object.assign(document.createElement("option"), {
+    value: "", textContent: "none: mocap and data audits only",
+  }));
+  for (const c of fits) launchSelect.append(Object.assign(document.createElement("option"), { value: c.id, textContent: c.id }));
+  const wanted = checkpointFor();
+  launchSelect.value = fits.some((c) => c.id === wanted) ? wanted : fits[0]?.id ?? "";
+}
+
+function describeJob(job) {
+  const p = job.progress;
+  if (job.state === "queued") return `audit job ${job.id} queued (Jobs tab)`;
+  if (job.state === "running") {
+    const rows = p && p.steps ? ` · ${p.step}/${p.steps} rows predicted` : "";
+    return `audit job ${job.id}: ${p ? p.phase : "starting"} ${Math.round(100 * (p?.fraction ?? 0))}%${rows}`;
+  }
+  if (job.state === "succeeded") return `audit job ${job.id} done: audit #${job.outputs.audit_run}, ${job.outputs.findings} findings`;
+  return `audit job ${job.id} ${job.state}${job.error ? `: ${job.error}` : ""}`;
+}
+
+async function followJob() {
+  clearTimeout(launch.timer);
+  if (!launch.job) return;
+  try {
+    const job = await getJSON(`jobs/${launch.job.id}`);
+    launch.job = job;
+    jobNote.textContent = describeJob(job);
+    jobNote.classList.toggle("error", job.state === "failed");
+    jobNote.dataset.state = job.state;
+    if (["queued", "running"].includes(job.state)) {
+      launch.timer = setTimeout(followJob, JOB_POLL_MS);
+      return;
+    }
+    launchButton.disabled = false;
+    // Its findings, once it succeeded: the latest audit of the recording it audited.
+    if (job.state === "succeeded" && job.outputs.audit_of === state.recording) refresh();
+  } catch (err) {
+    jobNote.textContent = err.message;
+    launch.timer = setTimeout(followJob, JOB_POLL_MS * 4);
+  }
+}
+
+launchButton.addEventListener("click", async () => {
+  if (!state.recording) return;
+  launchButton.disabled = true;
+  try {
+    const checkpoints = launchSelect.value ? [launchSelect.value] : [];
+    launch.job = await sendJSON("POST", "audit/jobs", { recording: state.recording, checkpoints });
+    jobNote.textContent = describeJob(launch.job);
+    followJob();
+  } catch (err) {
+    launchButton.disabled = false;
+    jobNote.textContent = err.message;
+    jobNote.classList.add("error");
+  }
+});
+
+// "Open" on an audit job of the job list: its recording's findings in this tab (another
+// recording is loaded in the viewer first, as every tab shows the page's recording).
+let openAfter = null;
+function showAudit() {
+  emit("select-tab", "audit");
+  fillLaunch();
+  refresh();
+}
+on("open-audit", ({ recording } = {}) => {
+  if (!recording || recording === state.recording) return showAudit();
+  openAfter = recording;
+  emit("open", { recording, row: null });
+});
+on("timeline", () => {
+  if (openAfter && state.recording === openAfter) {
+    openAfter = null;
+    showAudit();
+  }
+});
+
+document.querySelector('.tabs button[data-tab="audit"]').addEventListener("click", () => { fillLaunch(); refresh(); });
+on("catalog", () => { if (active()) fillLaunch(); });
 on("timeline", () => { if (active() && state.recording !== view.recording) refresh(); });
