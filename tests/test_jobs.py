@@ -491,8 +491,9 @@ def test_training_progress_fraction_and_eta() -> None:
     assert p.eta_s == pytest.approx(2.5 * 150.0 / 1.5)  # this process' pace
     resumed = training_progress(state | {"start_epoch": 1, "train_started": now - 50.0}, now)
     assert resumed is not None and resumed.eta_s == pytest.approx(2.5 * 50.0 / 0.5)
-    done = training_progress(state | {"phase": "done", "epoch": 4}, now)
+    done = training_progress(state | {"phase": "done", "epoch": 4, "time": now - 30.0}, now + 600)
     assert done is not None and (done.fraction, done.eta_s) == (1.0, 0.0)
+    assert done.elapsed_s == pytest.approx(120.0)  # to its last write, not to now
     assert training_progress(None, now) is None
 
 

@@ -151,9 +151,11 @@ def training_progress(state: dict[str, Any] | None, now: float) -> Progress | No
     fraction = done / epochs
     eta = None
     elapsed = None
-    started = state.get("train_started")
+    started, written = state.get("train_started"), state.get("time")
     if isinstance(started, int | float):
-        elapsed = max(0.0, now - float(started))
+        # A finished run took until its last progress write, however long ago that was.
+        end = float(written) if phase == "done" and isinstance(written, int | float) else now
+        elapsed = max(0.0, end - float(started))
         work = done - start_epoch  # epochs this process has done (a resumed run starts later)
         if phase == "done":
             eta = 0.0
