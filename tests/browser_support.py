@@ -55,6 +55,26 @@ def live_server(settings: Any, start_timeout_s: float = 60.0) -> Iterator[Any]:
 
 
 @contextmanager
+def site_server(
+    site: Any, tmp_path_factory: pytest.TempPathFactory, name: str, scene: bool = False
+) -> Iterator[tuple[str, Any]]:
+    """A live dashboard on `site`'s data and runs folders (a cache of its own, the 3D scene only
+    when asked): yields its URL and its services."""
+    from app.settings import Settings
+
+    port = free_port()
+    settings = Settings(
+        data_dir=site.data,
+        runs_dir=site.runs,
+        port=port,
+        viser_port=free_port() if scene else None,
+        cache_dir=tmp_path_factory.mktemp(f"{name}_cache"),
+    )
+    with live_server(settings, start_timeout_s=20) as app:
+        yield f"http://127.0.0.1:{port}/", app.state.services
+
+
+@contextmanager
 def browser_page(url: str, timeout_ms: int, width: int = 1600, height: int = 1000) -> Iterator[Any]:
     """A Chromium page on `url`, loaded (body[data-ready]); `page.errors` lists script errors."""
     from playwright import sync_api

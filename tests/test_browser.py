@@ -10,7 +10,7 @@ import time
 from collections.abc import Iterator
 
 import pytest
-from browser_support import ARTIFACTS, browser_page, free_port, live_server, needs_chromium
+from browser_support import ARTIFACTS, browser_page, needs_chromium, site_server
 from test_app_site import Site, dashboard_site
 
 sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -25,18 +25,8 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Site:
 
 @pytest.fixture(scope="module")
 def server(site: Site, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, object]]:
-    from app.settings import Settings
-
-    port = free_port()
-    settings = Settings(
-        data_dir=site.data,
-        runs_dir=site.runs,
-        port=port,
-        viser_port=free_port(),
-        cache_dir=tmp_path_factory.mktemp("browser_cache"),
-    )
-    with live_server(settings, start_timeout_s=20) as app:
-        yield f"http://127.0.0.1:{port}/", app.state.services
+    with site_server(site, tmp_path_factory, "browser", scene=True) as served:
+        yield served
 
 
 @pytest.fixture(scope="module")

@@ -8,7 +8,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from browser_support import ARTIFACTS, browser_page, free_port, live_server, needs_chromium
+from browser_support import ARTIFACTS, browser_page, needs_chromium, site_server
 from test_app_audit import AuditSite, build_audit_site
 from test_browser import TIMEOUT_MS
 
@@ -24,18 +24,8 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> AuditSite:
 
 @pytest.fixture(scope="module")
 def base_url(site: AuditSite, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    from app.settings import Settings
-
-    port = free_port()
-    settings = Settings(
-        data_dir=site.data,
-        runs_dir=site.runs,
-        port=port,
-        viser_port=None,
-        cache_dir=tmp_path_factory.mktemp("browser_audit_cache"),
-    )
-    with live_server(settings, start_timeout_s=20):
-        yield f"http://127.0.0.1:{port}/"
+    with site_server(site, tmp_path_factory, "browser_audit") as (url, _):
+        yield url
 
 
 @pytest.fixture(scope="module")

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Iterator
 
 import pytest
-from browser_support import ARTIFACTS, browser_page, free_port, live_server, needs_chromium
+from browser_support import ARTIFACTS, browser_page, needs_chromium, site_server
 from test_app_audit import AuditSite, build_audit_site
 from test_browser import TIMEOUT_MS
 
@@ -28,18 +28,10 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> AuditSite:
 
 @pytest.fixture(scope="module")
 def page(site: AuditSite, tmp_path_factory: pytest.TempPathFactory) -> Iterator[object]:
-    from app.settings import Settings
-
-    port = free_port()
-    settings = Settings(
-        data_dir=site.data,
-        runs_dir=site.runs,
-        port=port,
-        viser_port=None,
-        cache_dir=tmp_path_factory.mktemp("browser_frame_cache"),
-    )
-    url = f"http://127.0.0.1:{port}/"
-    with live_server(settings, start_timeout_s=20), browser_page(url, TIMEOUT_MS) as page:
+    with (
+        site_server(site, tmp_path_factory, "browser_frame") as (url, _),
+        browser_page(url, TIMEOUT_MS) as page,
+    ):
         page.wait_for_function("document.getElementById('frame').dataset.row !== ''")
         yield page
 

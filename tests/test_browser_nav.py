@@ -11,7 +11,7 @@ from contextlib import contextmanager
 from urllib.parse import parse_qs
 
 import pytest
-from browser_support import ARTIFACTS, browser_page, free_port, live_server, needs_chromium
+from browser_support import ARTIFACTS, browser_page, needs_chromium, site_server
 from test_app_site import Site, dashboard_site
 
 pytest.importorskip("playwright.sync_api", reason="playwright is not installed")
@@ -27,18 +27,8 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Site:
 
 @pytest.fixture(scope="module")
 def base_url(site: Site, tmp_path_factory: pytest.TempPathFactory) -> Iterator[str]:
-    from app.settings import Settings
-
-    port = free_port()
-    settings = Settings(
-        data_dir=site.data,
-        runs_dir=site.runs,
-        port=port,
-        viser_port=None,
-        cache_dir=tmp_path_factory.mktemp("browser_nav_cache"),
-    )
-    with live_server(settings, start_timeout_s=20):
-        yield f"http://127.0.0.1:{port}/"
+    with site_server(site, tmp_path_factory, "browser_nav") as (url, _):
+        yield url
 
 
 @pytest.fixture(scope="module")

@@ -14,9 +14,8 @@ from browser_support import (
     CHROMIUM,
     CHROMIUM_ARGS,
     browser_page,
-    free_port,
-    live_server,
     needs_chromium,
+    site_server,
 )
 from test_app_site import Site, dashboard_site
 
@@ -32,18 +31,8 @@ def site(tmp_path_factory: pytest.TempPathFactory) -> Site:
 
 @pytest.fixture(scope="module")
 def server(site: Site, tmp_path_factory: pytest.TempPathFactory) -> Iterator[tuple[str, object]]:
-    from app.settings import Settings
-
-    port = free_port()
-    settings = Settings(
-        data_dir=site.data,
-        runs_dir=site.runs,
-        port=port,
-        viser_port=free_port(),
-        cache_dir=tmp_path_factory.mktemp("scene_cache"),
-    )
-    with live_server(settings, start_timeout_s=20) as app:
-        yield f"http://127.0.0.1:{port}/", app.state.services
+    with site_server(site, tmp_path_factory, "scene", scene=True) as served:
+        yield served
 
 
 def wait_until(condition, what: str, timeout_s: float = 30.0) -> None:
