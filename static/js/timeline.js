@@ -5,7 +5,7 @@
 import { getJSON } from "./api.js";
 import { currentRow, emit, on, setStatus, state, stats } from "./state.js";
 import { html, setHTML } from "./html.js";
-import { drawFrame, fetchFrame, isAbort, settleRow, showError, showRow } from "./viewer.js";
+import { drawFrame, fetchFrame, firstAtOrAfter, isAbort, settleRow, showError, showRow } from "./viewer.js";
 
 const scrubber = document.getElementById("scrubber");
 const position = document.getElementById("position");
@@ -302,13 +302,7 @@ export function tickLabel(t, step, span) {
 
 // The fractional position at which the strip reaches time t (x is by position, not time).
 function positionOf(times, t) {
-  let lo = 0;
-  let hi = times.length - 1;
-  while (lo < hi) {
-    const mid = (lo + hi) >> 1;
-    if (times[mid] < t) lo = mid + 1;
-    else hi = mid;
-  }
+  const lo = firstAtOrAfter(times, t);
   if (lo === 0 || times[lo] === times[lo - 1]) return lo;
   return lo - 1 + (t - times[lo - 1]) / (times[lo] - times[lo - 1]);
 }

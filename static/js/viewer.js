@@ -417,8 +417,8 @@ async function loadOtherTimeline(cam) {
   return timeline;
 }
 
-// The position whose time is nearest to `t` in sorted times.
-export function nearestIndex(times, t) {
+// The first position in sorted times whose time is >= t (the last one if none is).
+export function firstAtOrAfter(times, t) {
   let lo = 0;
   let hi = times.length - 1;
   while (lo < hi) {
@@ -426,6 +426,12 @@ export function nearestIndex(times, t) {
     if (times[mid] < t) lo = mid + 1;
     else hi = mid;
   }
+  return lo;
+}
+
+// The position whose time is nearest to `t` in sorted times.
+export function nearestIndex(times, t) {
+  const lo = firstAtOrAfter(times, t);
   if (lo > 0 && Math.abs(times[lo - 1] - t) <= Math.abs(times[lo] - t)) return lo - 1;
   return lo;
 }
