@@ -122,16 +122,25 @@ def _vs_distance(vis: pd.DataFrame, _: pd.DataFrame):
     return fig
 
 
-def _leds(vis: pd.DataFrame, _: pd.DataFrame):
+def _led_columns(vis: pd.DataFrame) -> list[tuple[str, np.ndarray, np.ndarray, np.ndarray]]:
+    """Per LED of the table: its name, predicted p(on), true state, and which samples score it
+    (a known label on an LED facing the camera)."""
     names = [c[4:-5] for c in vis.columns if c.startswith("led_") and c.endswith("_prob")]
-    fig, axes = plt.subplots(1, max(1, len(names)), figsize=(9, 2.8), sharey=True, squeeze=False)
-    for ax, name in zip(axes[0], names, strict=False):
-        prob = vis[f"led_{name}_prob"].to_numpy(np.float64)
-        truth = vis[f"led_{name}_true"].to_numpy(np.float64)
+    out = []
+    for name in names:
         scored = np.ones(len(vis), bool)
         for flag in (f"led_{name}_known", f"facing_{name}"):
             if flag in vis:
                 scored &= vis[flag].to_numpy(bool)
+        prob = vis[f"led_{name}_prob"].to_numpy(np.float64)
+        out.append((name, prob, vis[f"led_{name}_true"].to_numpy(np.float64), scored))
+    return out
+
+
+def _leds(vis: pd.DataFrame, _: pd.DataFrame):
+    leds = _led_columns(vis)
+    fig, axes = plt.subplots(1, max(1, len(leds)), figsize=(9, 2.8), sharey=True, squeeze=False)
+    for ax, (name, prob, truth, scored) in zip(axes[0], leds, strict=False):
         for state, colour, label in ((1, "#d62728", "on"), (0, "#555555", "off")):
             sel = scored & (truth == state)
             ax.hist(prob[sel], bins=20, range=(0, 1), alpha=0.6, color=colour, label=label)
@@ -248,17 +257,10 @@ def _distance_data(vis: pd.DataFrame, seed: int) -> tuple[list[dict], list[int],
 
 
 def _led_data(vis: pd.DataFrame, _: int) -> tuple[list[dict], list[int], str]:
-    names = [c[4:-5] for c in vis.columns if c.startswith("led_") and c.endswith("_prob")]
     edges = np.linspace(0, 1, 21)
     centres = _clean((edges[:-1] + edges[1:]) / 2)
     panels = []
-    for name in names:
-        prob = vis[f"led_{name}_prob"].to_numpy(np.float64)
-        truth = vis[f"led_{name}_true"].to_numpy(np.float64)
-        scored = np.ones(len(vis), bool)
-        for flag in (f"led_{name}_known", f"facing_{name}"):
-            if flag in vis:
-                scored &= vis[flag].to_numpy(bool)
+    for name, prob, truth, scored in _led_columns(vis):
         series = []
         for state, colour, label in ((1, "#ff3b30", "true on"), (0, "#8a93a3", "true off")):
             counts, _ = np.histogram(prob[scored & (truth == state)], bins=edges)
