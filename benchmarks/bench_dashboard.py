@@ -213,21 +213,28 @@ def bench_browser(
         server.services.frames.maps_many(checkpoint, recording, rows)
         speeds = (("10", "10x real time (30 frames/s asked)"), ("0", "as fast as possible"))
         for speed, label in speeds if seconds > 0 else ():  # --play-seconds 0: screenshots only
-            page.click("#first")
-            page.select_option("#speed", speed)
-            page.click("#play")
-            page.wait_for_timeout(seconds * 1000)
-            frames, elapsed = page.evaluate(
-                "[window.__dash.stats.playFrames,"
-                " (performance.now() - window.__dash.stats.playStarted) / 1000]"
-            )
-            page.click("#play")
-            page.wait_for_selector("#play[data-state='paused']")
-            print(f"browser playback, {label:<34} {frames / elapsed:5.1f} frames/s sustained "
+            fps, elapsed = playback(page, speed, seconds)
+            print(f"browser playback, {label:<34} {fps:5.1f} frames/s sustained "
                   f"over {elapsed:.0f} s (target >= 30 with cached maps)")  # fmt: skip
         if shots is not None:
             screenshots(page, rows, shots, shot_row)
         browser.close()
+
+
+def playback(page, speed: str, seconds: float) -> tuple[float, float]:
+    """Play from the first frame at `speed` ("0": as fast as possible) for `seconds`: frames
+    drawn per second, and the seconds it played."""
+    page.click("#first")
+    page.select_option("#speed", speed)
+    page.click("#play")
+    page.wait_for_timeout(seconds * 1000)
+    frames, elapsed = page.evaluate(
+        "[window.__dash.stats.playFrames,"
+        " (performance.now() - window.__dash.stats.playStarted) / 1000]"
+    )
+    page.click("#play")
+    page.wait_for_selector("#play[data-state='paused']")
+    return frames / elapsed, elapsed
 
 
 def screenshots(page, rows: list[int], out: Path, shot_row: int | None = None) -> None:

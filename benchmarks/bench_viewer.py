@@ -21,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from bench_dashboard import Server, free_port
+from bench_dashboard import Server, free_port, playback
 
 from app.settings import Settings
 from ledpretext.demo import DEMO_RECORDING, DEMO_RUN, ensure_demo
@@ -112,20 +112,6 @@ def step_latencies(page, steps: int) -> list[float]:
     return out
 
 
-def playback_fps(page, seconds: float) -> float:
-    page.click("#first")
-    page.select_option("#speed", "10")
-    page.click("#play")
-    page.wait_for_timeout(seconds * 1000)
-    frames, elapsed = page.evaluate(
-        "[window.__dash.stats.playFrames,"
-        " (performance.now() - window.__dash.stats.playStarted) / 1000]"
-    )
-    page.click("#play")
-    page.wait_for_selector("#play[data-state='paused']")
-    return frames / elapsed
-
-
 def set_scene(page, open_: bool) -> None:
     """Open or close the pane with its button; an opened scene is connected and settled."""
     if (page.get_attribute("#scene-toggle", "aria-expanded") == "true") != open_:
@@ -152,7 +138,7 @@ def measure(browser, url: str, args) -> dict[bool, Figures]:
     for _ in range(2):
         for mode in (False, True):
             set_scene(page, mode)
-            fps[mode].append(playback_fps(page, args.play_seconds / 2))
+            fps[mode].append(playback(page, "10", args.play_seconds / 2)[0])
     print(f"  {page.evaluate('window.__dash.stats.scene.sent')} scene updates sent")
     context.close()
     return {mode: Figures(steps[mode], float(np.mean(fps[mode])), loads[mode]) for mode in loads}

@@ -244,12 +244,19 @@ def presence_auc(table: pd.DataFrame) -> float:
 HIDDEN_SHARE, FEW_PIXELS = 0.5, 200
 
 
+def with_truth(table: pd.DataFrame, columns: Sequence[str]) -> pd.DataFrame:
+    """A per-sample table with columns of the renderer's truth beside its recordings (and
+    `any_seen`: some LED of the peer was seen), matched frame by frame."""
+    truth = pd.concat(pd.read_parquet(truth_path(r)) for r in table["recording"].unique())
+    seen = [c for c in truth.columns if c.startswith("seen_")]
+    truth = truth.assign(any_seen=truth[seen].any(axis=1))[["t_ns", "camera", *columns]]
+    return table.merge(truth, on=["t_ns", "camera"], how="left", validate="one_to_one")
+
+
 def presence_auc_clear(table: pd.DataFrame) -> tuple[float, float]:
     """Presence AUC without the in-view frames whose peer the image barely shows (from the
     renderer's truth beside the test recording), and the share of in-view frames left out."""
-    truths = [pd.read_parquet(truth_path(r)) for r in table["recording"].unique()]
-    truth = pd.concat(truths)[["t_ns", "camera", "occluded_fraction", "peer_pixels"]]
-    merged = table.merge(truth, on=["t_ns", "camera"], how="left", validate="one_to_one")
+    merged = with_truth(table, ["occluded_fraction", "peer_pixels"])
     visible = merged["visible"].to_numpy(bool)
     barely = visible & (
         (merged["occluded_fraction"].to_numpy(float) > HIDDEN_SHARE)
@@ -263,11 +270,7 @@ def presence_auc_clear(table: pd.DataFrame) -> tuple[float, float]:
 def no_led_seen_share(table: pd.DataFrame) -> float:
     """The share of in-view test frames in which the renderer saw none of the peer's LEDs
     (occluded or facing away): no LED-read score can tell them from an empty frame."""
-    truths = [pd.read_parquet(truth_path(r)) for r in table["recording"].unique()]
-    truth = pd.concat(truths)
-    seen = [c for c in truth.columns if c.startswith("seen_")]
-    truth = truth.assign(any_seen=truth[seen].any(axis=1))[["t_ns", "camera", "any_seen"]]
-    merged = table.merge(truth, on=["t_ns", "camera"], how="left", validate="one_to_one")
+    merged = with_truth(table, ["any_seen"])
     visible = merged["visible"].to_numpy(bool)
     return float((visible & ~merged["any_seen"].to_numpy(bool)).sum() / max(1, visible.sum()))
 
